@@ -1,0 +1,103 @@
+"""Atomic file output and checksums.
+
+Every file mapkit writes goes through here: data is written to a temporary file in the
+destination directory and renamed over the target only once it is complete, so a killed
+run never leaves a file that looks finished.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+from mapkit.errors import OutputExistsError
+
+__all__ = [
+    "atomic_directory",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "check_writable",
+    "sha256_file",
+]
+
+
+def check_writable(path: Path, *, force: bool) -> None:
+    """Raise :class:`OutputExistsError` if ``path`` exists and ``force`` is not set."""
+    if path.exists() and not force:
+        raise OutputExistsError(f"{path}: already exists (use --force to overwrite)")
+
+
+def _default_mode() -> int:
+    """The permission bits a plain ``open(path, "w")`` would give (0o666 minus the umask)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and a rename.
+
+    The file gets the usual permissions (0o666 minus the umask), not mkstemp's 0o600.
+    """
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise OutputExistsError(f"{path}: directory {path.parent} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, _default_mode())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write UTF-8 ``text`` to ``path`` atomically."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+@contextlib.contextmanager
+def atomic_directory(path: Path, *, force: bool) -> Iterator[Path]:
+    """Build a directory under a temporary name and rename it to ``path`` when the block ends.
+
+    Yields the temporary directory to fill. If the block raises (or the process is killed),
+    ``path`` is left as it was and the temporary directory, whose name starts with a dot
+    and ends in ``.partial``, is removed (or, after a kill, stays clearly unfinished).
+    """
+    path = Path(path)
+    check_writable(path, force=force)
+    if not path.parent.is_dir():
+        raise OutputExistsError(f"{path}: directory {path.parent} does not exist")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
+    try:
+        yield tmp
+        if path.exists():
+            old = path.with_name(f".{path.name}.old")
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(path, old)
+            os.replace(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def sha256_file(path: Path) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

@@ -1,0 +1,1 @@
+"""mapkit.train: the pose network and its training loop (builds on the mapkit core; imports torch)."""
