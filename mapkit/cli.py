@@ -1,0 +1,399 @@
+"""The ``mapkit`` command line: a thin layer over the library functions.
+
+Every command turns a :class:`~mapkit.errors.MapkitError` into one line on stderr and exit
+code 2; usage errors also exit 2 with one line. Commands print the files they read and
+wrote, and record their outputs in ``mapkit.yaml`` (see :mod:`mapkit.workspace`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import NoReturn
+
+from mapkit import __version__
+from mapkit.errors import MapkitError, UsageError
+
+__all__ = ["main"]
+
+Handler = Callable[[argparse.Namespace], int]
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors and exit code 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+def _fmt() -> type[argparse.RawDescriptionHelpFormatter]:
+    return argparse.RawDescriptionHelpFormatter
+
+
+def _say(msg: str) -> None:
+    print(msg, flush=True)
+
+
+# ----------------------------------------------------------------- info
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    from mapkit.info import map_info
+    from mapkit.occmap import load_map
+    from mapkit.workspace import load_workspace
+
+    path = args.map
+    if path is None:
+        ws = load_workspace()
+        path = ws.clean_map or ws.map
+        if path is None:
+            raise UsageError("no map given and none recorded in mapkit.yaml: mapkit info MAP.yaml")
+    for line in map_info(load_map(path)).lines():
+        _say(line)
+    return 0
+
+
+def _add_info(sub: argparse._SubParsersAction[_Parser]) -> None:
+    p = sub.add_parser(
+        "info",
+        help="describe a map_server map",
+        description="Print a map's size, resolution, origin, free/occupied/unknown areas, "
+        "connected free regions and dominant wall direction.",
+        epilog="examples:\n  mapkit info maps/apartment.yaml\n"
+        "  mapkit info          # the map recorded in mapkit.yaml",
+        formatter_class=_fmt(),
+    )
+    p.add_argument("map", nargs="?", type=Path, help="map YAML (default: the cleaned map in mapkit.yaml)")
+    p.set_defaults(func=_cmd_info)
+
+
+# ---------------------------------------------------------------- clean
+
+
+def _cmd_clean(args: argparse.Namespace) -> int:
+    from mapkit.clean import CleanOptions, clean_map_file, load_segments, parse_segment
+    from mapkit.workspace import load_workspace, record
+
+    src = args.map
+    if src is None:
+        src = load_workspace().map
+        if src is None:
+            raise UsageError("no map given and none recorded in mapkit.yaml: mapkit clean MAP.yaml")
+    segments = [parse_segment(s) for s in args.close]
+    if args.doors_file is not None:
+        segments.extend(load_segments(args.doors_file))
+    options = CleanOptions(
+        thresholds=_parse_thresholds(args.thresholds),
+        denoise=not args.no_denoise,
+        speck_area_m2=args.speck_area,
+        hole_area_m2=args.hole_area,
+        close_segments_m=tuple(segments),
+        deskew=not args.no_deskew,
+        deskew_deg=args.deskew_deg,
+        close_doorways=not args.no_close_doorways,
+        door_width_m=args.door_width,
+        close_interior_doorways=args.close_interior_doorways,
+        remove_leaks=not args.no_leaks,
+        leak_width_m=args.leak_width,
+        min_region_area_m2=args.min_region_area,
+        thicken_m=args.thicken,
+        crop=not args.no_crop,
+        crop_margin_m=args.crop_margin,
+    )
+    _say(f"input   {src}")
+    out = clean_map_file(
+        src,
+        args.output,
+        options=options,
+        report_path=args.report,
+        picture_path=args.picture,
+        force=args.force,
+    )
+    res = out.result
+    for step in res.steps:
+        _say(f"  {step.name:<15} {step.pixels_changed:>9} px changed")
+    _say(
+        f"deskew  {res.deskew_deg:+.2f} deg"
+        + (
+            f" (a second wall direction at {res.secondary_wall_deg:+.2f} deg was not aligned)"
+            if res.secondary_wall_deg is not None
+            else ""
+        )
+    )
+    for d in res.doors[:5]:
+        _say(
+            f"door    ({d.x1_m:.2f}, {d.y1_m:.2f}) - ({d.x2_m:.2f}, {d.y2_m:.2f}) m, "
+            f"{d.width_m:.2f} m wide [{d.kind}]"
+        )
+    if len(res.doors) > 5:
+        _say(f"        ... and {len(res.doors) - 5} more doors (listed in the report)")
+    t = res.T_clean_source
+    _say(f"T_clean_source  [{t.x_m:.4f}, {t.y_m:.4f}, {t.yaw_rad:.6f}]  ({res.seconds:.2f} s)")
+    _say(f"wrote   {out.yaml_path}, {out.image_path.name}")
+    _say(f"wrote   {out.report_path}")
+    _say(f"wrote   {out.picture_path}")
+    ws = record(map=src, clean_map=out.yaml_path)
+    _say(f"recorded map and clean_map in {ws.path}")
+    return 0
+
+
+def _parse_thresholds(text: str) -> str | tuple[float, float]:
+    if text in ("auto", "yaml"):
+        return text
+    parts = text.replace(" ", "").split(",")
+    try:
+        occ, free = (float(v) for v in parts)
+    except ValueError:
+        raise UsageError(
+            f"--thresholds expects auto, yaml or OCC,FREE (e.g. 0.65,0.196), got {text!r}"
+        ) from None
+    return occ, free
+
+
+def _add_clean(sub: argparse._SubParsersAction[_Parser]) -> None:
+    from mapkit.clean import CleanOptions
+
+    d = CleanOptions()
+    p = sub.add_parser(
+        "clean",
+        help="clean a SLAM map: noise, ray leaks, deskew, doorways, crop",
+        description="Clean a map_server occupancy map (GMapping, slam_toolbox, Cartographer): remove "
+        "noise, close doorways, deskew the walls onto the axes, remove free space that leaked "
+        "outside the building, crop. Writes the cleaned map (YAML + PGM), a JSON report and a "
+        "before/after PNG. The cleaned YAML keeps T_clean_source, the transform from the source "
+        "map frame into the cleaned frame, under its 'mapkit:' key. Every step is on by default.",
+        epilog="examples:\n"
+        "  mapkit clean map.yaml                       # writes map_clean.yaml beside map.yaml\n"
+        "  mapkit clean map.yaml -o clean.yaml --door-width 1.2\n"
+        "  mapkit clean map.yaml --close 1.0,2.0,1.9,2.0 --close 4,0.5,4,1.4   # source-frame metres\n"
+        "  mapkit clean map.yaml --no-deskew --thicken 0.05 --force",
+        formatter_class=_fmt(),
+    )
+    p.add_argument("map", nargs="?", type=Path, help="input map YAML (default: the map in mapkit.yaml)")
+    p.add_argument("-o", "--output", type=Path, help="output map YAML (default: <input>_clean.yaml)")
+    p.add_argument("--report", type=Path, help="JSON report (default: <output>.json)")
+    p.add_argument("--picture", type=Path, help="before/after PNG (default: <output>_before_after.png)")
+    p.add_argument("--force", action="store_true", help="overwrite existing outputs (never the input)")
+    p.add_argument(
+        "--thresholds",
+        default="auto",
+        metavar="auto|yaml|OCC,FREE",
+        help="how to read the source image: auto (default: a flat grey background is unknown, "
+        "darker greys are walls), yaml (map_server's reading with the YAML thresholds), or "
+        "explicit occupied,free probabilities",
+    )
+    g = p.add_argument_group("noise")
+    g.add_argument("--no-denoise", action="store_true", help="keep specks, holes and salt")
+    g.add_argument(
+        "--speck-area",
+        type=float,
+        default=d.speck_area_m2,
+        metavar="M2",
+        help="occupied specks smaller than this are removed (m², default %(default)s)",
+    )
+    g.add_argument(
+        "--hole-area",
+        type=float,
+        default=d.hole_area_m2,
+        metavar="M2",
+        help="holes/islands smaller than this are filled (m², default %(default)s)",
+    )
+    g = p.add_argument_group("doorways")
+    g.add_argument(
+        "--close",
+        action="append",
+        default=[],
+        metavar="X1,Y1,X2,Y2",
+        help="close this segment (metres, source map frame); repeatable",
+    )
+    g.add_argument(
+        "--doors-file",
+        type=Path,
+        metavar="YAML",
+        help="segments to close from a YAML list of [x1, y1, x2, y2]",
+    )
+    g.add_argument("--no-close-doorways", action="store_true", help="do not close doorways automatically")
+    g.add_argument(
+        "--door-width",
+        type=float,
+        default=d.door_width_m,
+        metavar="M",
+        help="wall gaps narrower than this are doorways (m, default %(default)s)",
+    )
+    g.add_argument(
+        "--close-interior-doorways",
+        action="store_true",
+        help="also close doorways between rooms, not only those leading outside",
+    )
+    g = p.add_argument_group("deskew")
+    g.add_argument("--no-deskew", action="store_true", help="keep the map's rotation")
+    g.add_argument(
+        "--deskew-deg",
+        type=float,
+        metavar="DEG",
+        help="remove this wall angle instead of estimating it (degrees, map frame)",
+    )
+    g = p.add_argument_group("ray leaks")
+    g.add_argument("--no-leaks", action="store_true", help="keep free space outside the building")
+    g.add_argument(
+        "--leak-width",
+        type=float,
+        default=d.leak_width_m,
+        metavar="M",
+        help="free passages narrower than this that lead outside are leaks (m, default %(default)s)",
+    )
+    g.add_argument(
+        "--min-region-area",
+        type=float,
+        default=d.min_region_area_m2,
+        metavar="M2",
+        help="smaller free regions (other than the largest) are dropped (m², default %(default)s)",
+    )
+    g = p.add_argument_group("walls and extent")
+    g.add_argument(
+        "--thicken",
+        type=float,
+        default=d.thicken_m,
+        metavar="M",
+        help="grow walls by this much (m, default %(default)s = off)",
+    )
+    g.add_argument("--no-crop", action="store_true", help="keep the full image extent")
+    g.add_argument(
+        "--crop-margin",
+        type=float,
+        default=d.crop_margin_m,
+        metavar="M",
+        help="margin around the content when cropping (m, default %(default)s)",
+    )
+    p.set_defaults(func=_cmd_clean)
+
+
+# ------------------------------------------------------------- generate
+
+
+def _parse_size(text: str) -> tuple[float, float]:
+    parts = text.lower().replace(" ", "").split("x")
+    try:
+        w, h = (float(v) for v in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected WIDTHxHEIGHT in metres, e.g. 12x16, got {text!r}"
+        ) from None
+    return w, h
+
+
+def _cmd_generate(args: argparse.Namespace) -> int:
+    from mapkit.fileio import check_writable
+    from mapkit.generate import generate_apartment
+    from mapkit.occmap import save_map
+    from mapkit.workspace import record
+
+    out: Path = args.output
+    check_writable(out, force=args.force)
+    m = generate_apartment(
+        args.rooms,
+        size_m=args.size,
+        seed=args.seed,
+        resolution_m=args.resolution,
+        wall_thickness_m=args.wall_thickness,
+        door_width_m=args.door_width,
+    )
+    yaml_path, image_path = save_map(m, out, force=args.force)
+    _say(
+        f"apartment {args.rooms} rooms, {args.size[0]:g} x {args.size[1]:g} m, seed {args.seed}: "
+        f"{m.width_px} x {m.height_px} px at {m.resolution_m:g} m/px"
+    )
+    _say(f"wrote   {yaml_path}, {image_path.name}")
+    ws = record(map=yaml_path, clean_map=yaml_path)
+    _say(f"recorded map and clean_map in {ws.path}")
+    return 0
+
+
+def _add_generate(sub: argparse._SubParsersAction[_Parser]) -> None:
+    p = sub.add_parser(
+        "generate",
+        help="generate a random apartment map (the paper's section 4)",
+        description="Generate a random apartment layout with a set number of rooms of slightly varying "
+        "sizes, walls and doorways, written as a map_server map (trinary PGM + YAML). The same seed "
+        "gives the same map.",
+        epilog="examples:\n"
+        "  mapkit generate -o apartment.yaml\n"
+        "  mapkit generate --rooms 7 --seed 3 --size 12x16 -o maps/apartment_7rooms.yaml\n"
+        "  mapkit generate --rooms 3 --resolution 0.025 -o fine.yaml",
+        formatter_class=_fmt(),
+    )
+    p.add_argument("--rooms", type=int, default=5, help="number of rooms (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
+    p.add_argument(
+        "--size",
+        type=_parse_size,
+        default=(12.0, 16.0),
+        metavar="WxH",
+        help="apartment size in metres (default 12x16)",
+    )
+    p.add_argument(
+        "--resolution", type=float, default=0.05, metavar="M", help="m per pixel (default %(default)s)"
+    )
+    p.add_argument(
+        "--wall-thickness",
+        type=float,
+        default=0.1,
+        metavar="M",
+        help="wall thickness (default %(default)s m)",
+    )
+    p.add_argument(
+        "--door-width", type=float, default=0.9, metavar="M", help="doorway width (default %(default)s m)"
+    )
+    p.add_argument(
+        "-o", "--output", type=Path, default=Path("apartment.yaml"), help="output YAML (default %(default)s)"
+    )
+    p.add_argument("--force", action="store_true", help="overwrite existing files")
+    p.set_defaults(func=_cmd_generate)
+
+
+# ------------------------------------------------------------------ main
+
+
+def build_parser() -> _Parser:
+    parser = _Parser(
+        prog="mapkit",
+        description="mapkit: stateless robot localization from one 2D LiDAR scan in a known map. "
+        "Pipeline: map_server map -> mapkit clean -> mapkit synth -> mapkit train -> evaluate.",
+        epilog="examples:\n  mapkit generate -o apartment.yaml\n  mapkit clean map.yaml\n"
+        "  mapkit info map_clean.yaml\n\n"
+        "Run 'mapkit COMMAND --help' for a command's options.",
+        formatter_class=_fmt(),
+    )
+    parser.add_argument("--version", action="version", version=f"mapkit {__version__}")
+    sub = parser.add_subparsers(title="commands", metavar="COMMAND", parser_class=_Parser)
+    _add_info(sub)
+    _add_clean(sub)
+    _add_generate(sub)
+    return parser
+
+
+def run(argv: Sequence[str] | None, parser: argparse.ArgumentParser, prog: str) -> int:
+    """Parse and run; map known errors to one line and exit code 2."""
+    args = parser.parse_args(argv)
+    func: Handler | None = getattr(args, "func", None)
+    if func is None:
+        parser.print_help(sys.stderr)
+        return 2
+    try:
+        return func(args)
+    except MapkitError as err:
+        print(f"{prog}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run(argv, build_parser(), "mapkit")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,47 @@
+"""Imports run one way: the core never loads torch, rosbags or matplotlib."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+CORE = [
+    "mapkit",
+    "mapkit.errors",
+    "mapkit.geometry",
+    "mapkit.occmap",
+    "mapkit.fileio",
+    "mapkit.steps",
+    "mapkit.deskew",
+    "mapkit.denoise",
+    "mapkit.doors",
+    "mapkit.clean",
+    "mapkit.render",
+    "mapkit.info",
+    "mapkit.generate",
+    "mapkit.workspace",
+    "mapkit.cli",
+]
+HEAVY = ("torch", "rosbags", "matplotlib", "open3d")
+
+
+@pytest.mark.parametrize("module", CORE)
+def test_core_module_imports_no_heavy_packages(module: str) -> None:
+    code = (
+        f"import sys, {module}\n"
+        f"bad = sorted(m for m in sys.modules if m.split('.')[0] in {HEAVY!r})\n"
+        "print(','.join(bad))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "", f"{module} imports {out.stdout.strip()}"
+
+
+def test_command_line_help_stays_light() -> None:
+    code = (
+        "import sys\nfrom mapkit.cli import build_parser\nbuild_parser()\n"
+        f"print(','.join(sorted(m for m in sys.modules if m.split('.')[0] in {HEAVY!r})))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == ""

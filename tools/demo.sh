@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# `make demo`: the pipeline on bundled data, in demo_out/. Works on a fresh clone; also cleans
+# the real Intel map when ../shared/data is present.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+root=$(pwd)
+VENV=${VENV:-.venv}
+mapkit="$root/$VENV/bin/mapkit"
+py="$root/$VENV/bin/python"
+out=demo_out
+mkdir -p "$out"
+cd "$out"
+rm -f mapkit.yaml
+
+echo "== 1. generate the bundled 12 x 16 m apartment (the paper's section 4)"
+"$mapkit" generate --rooms 5 --seed 0 --size 12x16 -o apartment.yaml --force
+"$mapkit" info apartment.yaml
+
+echo
+echo "== 2. make it look like a GMapping map (tilted 6 deg, speckle, ray fans through windows)"
+"$py" - <<'PY'
+from mapkit.degrade import slam_like
+from mapkit.occmap import load_map, save_map
+m = slam_like(load_map("apartment.yaml"), tilt_deg=6.0, window_fans=3, seed=1)
+print("wrote", *save_map(m, "apartment_slam.yaml", force=True))
+PY
+
+echo
+echo "== 3. clean it (mapkit clean): the tilt it must find is 6 deg"
+"$mapkit" clean apartment_slam.yaml -o apartment_slam_clean.yaml --force
+
+if [ -f "$root/../shared/data/intel/intel_map.yaml" ]; then
+    echo
+    echo "== 4. clean the real Intel Research Lab map from ../shared/data"
+    "$mapkit" clean "$root/../shared/data/intel/intel_map.yaml" -o intel_clean.yaml --force
+fi
+
+echo
+echo "demo done: pictures and maps in $root/$out/ (open *_before_after.png)"
