@@ -13,7 +13,7 @@ from pathlib import Path
 
 from mapkit import __version__
 from mapkit.clean import clean_map
-from mapkit.deskew import measure_tilt
+from mapkit.deskew import measure_tilt, tilt_after_deskew
 from mapkit.fileio import atomic_write_text
 from mapkit.occmap import load_map
 from mapkit.steps import to_trinary
@@ -37,6 +37,7 @@ def main() -> None:
         t_clean = time.perf_counter() - t0
         before = measure_tilt(to_trinary(src))
         after = measure_tilt(res.cleaned)
+        family = tilt_after_deskew(res.source_as_read or to_trinary(src), res.deskew_deg)
         row = {
             "map": str(path.relative_to(SHARED)),
             "size_px": [src.width_px, src.height_px],
@@ -48,6 +49,9 @@ def main() -> None:
             "tilt_before_deg": before.residual_deg,
             "tilt_after_deg": after.residual_deg,
             "worst_long_wall_after_deg": after.max_long_wall_deg,
+            "family_offset_after_deg": family.offset_deg,
+            "family_spread_deg": family.spread_deg,
+            "family_segments": family.n_segments,
             "doors_closed": len(res.doors),
             "pixels_changed": {s.name: s.pixels_changed for s in res.steps},
             "load_s": t_load,
@@ -56,7 +60,8 @@ def main() -> None:
         rows.append(row)
         print(
             f"{row['map']:<50} deskew {res.deskew_deg:+7.2f} deg  tilt {before.residual_deg:5.2f} -> "
-            f"{after.residual_deg:4.2f} deg  doors {len(res.doors):2d}  clean {t_clean:6.2f} s",
+            f"{after.residual_deg:4.2f} deg  family {family.offset_deg:+5.2f} deg  "
+            f"doors {len(res.doors):2d}  clean {t_clean:6.2f} s",
             flush=True,
         )
     out = HERE / "results" / "clean.json"

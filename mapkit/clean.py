@@ -43,7 +43,7 @@ from mapkit.doors import Door, close_doorways, close_segments
 from mapkit.errors import MapFormatError, OutputExistsError, UsageError
 from mapkit.fileio import atomic_write_bytes, atomic_write_text, check_writable, sha256_file
 from mapkit.geometry import Pose2D
-from mapkit.occmap import OccupancyMap, load_map, save_map
+from mapkit.occmap import OccupancyMap, image_path_of, load_map, save_map
 from mapkit.steps import StepReport, Thresholds, auto_thresholds, changed_pixels, reclassify, to_trinary
 
 __all__ = [
@@ -288,7 +288,7 @@ def clean_map_file(
     out_image = out_yaml.with_suffix(".pgm")
     inputs = {src_yaml.resolve()}
     if source.source_path is not None:
-        inputs.add(_image_of(src_yaml))
+        inputs.add(image_path_of(src_yaml))
     for p in (out_yaml, out_image, rep_path, pic_path):
         if p.resolve() in inputs:
             raise OutputExistsError(f"{p}: refusing to write over the input map")
@@ -297,7 +297,7 @@ def clean_map_file(
             raise OutputExistsError(f"{p}: directory {p.parent} does not exist")
     result = clean_map(source, options)
     meta = dict(result.cleaned.mapkit_meta)
-    meta["source_sha256"] = sha256_file(_image_of(src_yaml))
+    meta["source_sha256"] = sha256_file(image_path_of(src_yaml))
     cleaned = replace(result.cleaned, mapkit_meta=meta)
     result = replace(result, cleaned=cleaned)
     png = before_after_png(source, result)
@@ -306,14 +306,6 @@ def clean_map_file(
     atomic_write_text(rep_path, json.dumps(result.report(), indent=2) + "\n")
     atomic_write_bytes(pic_path, png)
     return CleanOutputs(yaml_path, image_path, rep_path, pic_path, result)
-
-
-def _image_of(yaml_path: Path) -> Path:
-    import yaml
-
-    doc = yaml.safe_load(yaml_path.read_text(encoding="utf-8"))
-    image = Path(str(doc["image"]))
-    return (image if image.is_absolute() else yaml_path.parent / image).resolve()
 
 
 def parse_segment(text: str) -> Segment:

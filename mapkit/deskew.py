@@ -55,6 +55,7 @@ from mapkit.occmap import (
 from mapkit.steps import StepReport
 
 __all__ = [
+    "FamilyTilt",
     "TiltMeasurement",
     "WallAngles",
     "crop_to_content",
@@ -62,6 +63,7 @@ __all__ = [
     "estimate_wall_angles",
     "measure_tilt",
     "thicken_walls",
+    "tilt_after_deskew",
     "walls_from_occupied",
 ]
 
@@ -595,6 +597,50 @@ def measure_tilt(m: OccupancyMap, *, min_length_m: float = 1.5) -> TiltMeasureme
 
 
 # ==================================================================== deskew
+
+
+@dataclass(frozen=True)
+class FamilyTilt:
+    """How far the dominant wall family lies from the axes after removing ``deskew_deg`` (method B).
+
+    Measured on the **source** raster, before any resampling: rotating a raster staircases its
+    walls, and line fits on a freshly rotated map are drawn towards the pixel axes, so a check
+    on the cleaned map would measure the resampling rather than the deskew. The long wall
+    segments of the source whose direction lies within ``window_deg`` of the removed angle
+    (the family the deskew aligned) are compared with the removed angle.
+
+    Attributes:
+        offset_deg: length-weighted median of their signed deviation from the axes after the
+            deskew: the tilt the deskew left (``nan`` when no segment is in the window).
+        spread_deg: length-weighted median of ``|deviation|``: how crooked the individual
+            walls are about their family (a property of the map no rotation removes).
+        n_segments: segments in the family.
+        n_long_walls: long segments found in all.
+    """
+
+    offset_deg: float
+    spread_deg: float
+    n_segments: int
+    n_long_walls: int
+
+
+def tilt_after_deskew(
+    source: OccupancyMap, deskew_deg: float, *, window_deg: float = 3.0, min_length_m: float = 1.5
+) -> FamilyTilt:
+    """Independent check of a deskew angle: see :class:`FamilyTilt`."""
+    t = measure_tilt(source, min_length_m=min_length_m)
+    seg = np.asarray(t.segments_deg, dtype=np.float64)
+    length = np.asarray(t.segments_length_m, dtype=np.float64)
+    dev = _fold_deg(seg - deskew_deg)
+    near = np.abs(dev) < window_deg
+    if not near.any():
+        return FamilyTilt(math.nan, math.nan, 0, int(seg.size))
+    return FamilyTilt(
+        offset_deg=_weighted_median(dev[near], length[near]),
+        spread_deg=_weighted_median(np.abs(dev[near]), length[near]),
+        n_segments=int(near.sum()),
+        n_long_walls=int(seg.size),
+    )
 
 
 def _clean_frame_grid(m: OccupancyMap, T_clean_source: Pose2D) -> tuple[Pose2D, int, int]:

@@ -58,6 +58,7 @@ __all__ = [
     "OccupancyMap",
     "classify_occupancy",
     "decode_pixels",
+    "image_path_of",
     "load_map",
     "save_map",
 ]
@@ -467,6 +468,11 @@ def decode_pixels(
     return classify_occupancy(
         occ, alpha_quantum, mode=mode, occupied_thresh=occupied_thresh, free_thresh=free_thresh
     )
+
+
+def image_path_of(yaml_path: str | Path) -> Path:
+    """The resolved image file a map YAML names (the YAML is validated as by :func:`load_map`)."""
+    return _read_yaml(Path(yaml_path)).image_path.resolve()
 
 
 def load_map(yaml_path: str | Path) -> OccupancyMap:

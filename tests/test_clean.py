@@ -10,7 +10,7 @@ import pytest
 
 from mapkit.clean import CleanOptions, clean_map, clean_map_file, load_segments, parse_segment
 from mapkit.degrade import slam_like
-from mapkit.deskew import measure_tilt
+from mapkit.deskew import measure_tilt, tilt_after_deskew
 from mapkit.errors import UsageError
 from mapkit.generate import generate_apartment
 from mapkit.geometry import Pose2D, se2_compose
@@ -138,27 +138,20 @@ REAL = sorted(
     str(p.relative_to(SHARED_DATA))
     for p in [*SHARED_DATA.glob("maps/*/*.yaml"), *SHARED_DATA.glob("intel/*.yaml")]
 )
-# How straight each real map comes out, by the independent Hough measure (measure_tilt):
-#   "residual": median |deviation| of the long walls from the axes < 0.5 deg (straight buildings);
-#   "offset": the long-wall family's signed median < 0.5 deg, its walls ragged about it (basement);
-#   "small": a few short walls of small rooms or ragged walls, where the gradient estimate and the
-#            Hough measure disagree by up to 1.5 deg (known shortfall, docs/cleaning.md);
-#   "irregular": not one rectilinear family (ac109_2: walls at -14, +2, +6 deg; ac109_4).
-STRAIGHTNESS = {
-    "maps/f1tenth_levine/levine.yaml": "residual",
-    "maps/hbrs_brsu_c069/map.yaml": "small",
-    "maps/olin_ac109_2017/ac109_1.yaml": "small",
-    "maps/olin_ac109_2017/ac109_2.yaml": "irregular",
-    "maps/olin_ac109_2017/ac109_3.yaml": "small",
-    "maps/olin_ac109_2017/ac109_4.yaml": "irregular",
-    "maps/olin_mac_2022/ac112_to_lot_a.yaml": "residual",
-    "maps/olin_mac_2022/gauntlet.yaml": "residual",
-    "maps/olin_mac_2022/mac_1st_floor_9_23.yaml": "residual",
-    "maps/olin_mac_2022/mac_1st_floor_final.yaml": "residual",
-    "maps/racecar_basement/basement_fixed.map.yaml": "offset",
-    "maps/turtlebot_willow/willow-2010-02-18-0.10.yaml": "residual",
-    "intel/intel_map.yaml": "residual",
+# Straight buildings: the independent Hough measure (measure_tilt) on the cleaned map reads
+# < 0.5 deg. Elsewhere (small rooms, ragged walls) line fits on a freshly rotated raster are
+# unreliable at the 1-deg level, so the deskew is checked on the source raster instead
+# (tilt_after_deskew). ac109_2 is not rectilinear (walls at -14, +2 and +6 deg).
+STRAIGHT = {
+    "maps/f1tenth_levine/levine.yaml",
+    "maps/olin_mac_2022/ac112_to_lot_a.yaml",
+    "maps/olin_mac_2022/gauntlet.yaml",
+    "maps/olin_mac_2022/mac_1st_floor_9_23.yaml",
+    "maps/olin_mac_2022/mac_1st_floor_final.yaml",
+    "maps/turtlebot_willow/willow-2010-02-18-0.10.yaml",
+    "intel/intel_map.yaml",
 }
+IRREGULAR = {"maps/olin_ac109_2017/ac109_2.yaml"}
 
 
 @pytest.mark.parametrize("rel", REAL)
@@ -168,14 +161,14 @@ def test_real_map_cleans_straight(rel: str) -> None:
     free_m2 = res.cleaned.free_mask.sum() * res.cleaned.cell_area_m2
     assert free_m2 > 0.5  # ac109_3 is one 3 m² room; ac109_4 a partial scan of a room, mostly fans
     assert res.cleaned.origin.yaw_rad == 0.0
-    tilt = measure_tilt(res.cleaned)
-    kind = STRAIGHTNESS[rel]
-    if kind == "residual":
-        assert tilt.residual_deg < 0.5
-    elif kind == "offset":
-        assert abs(tilt.offset_deg) < 0.5 and tilt.residual_deg < 0.75
-    elif kind == "small":
-        assert abs(tilt.offset_deg) < 1.5
+    assert res.source_as_read is not None
+    family = tilt_after_deskew(res.source_as_read, res.deskew_deg)
+    if rel in IRREGULAR:
+        assert abs(family.offset_deg) < 1.0
+    else:
+        assert abs(family.offset_deg) < 0.5, family
+    if rel in STRAIGHT:
+        assert measure_tilt(res.cleaned).residual_deg < 0.5
     # never a half turn: the smallest rotation that aligns the walls
     assert abs(res.T_clean_source.yaw_rad) <= np.radians(45.0) + 1e-9
 
