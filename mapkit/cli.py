@@ -8,15 +8,19 @@ wrote, and record their outputs in ``mapkit.yaml`` (see :mod:`mapkit.workspace`)
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import NoReturn
+from typing import TYPE_CHECKING, NoReturn
 
 from mapkit import __version__
 from mapkit.errors import MapkitError, UsageError
 
 __all__ = ["main"]
+
+if TYPE_CHECKING:
+    from mapkit.scanner import ScannerModel as ScannerModelT
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -353,6 +357,245 @@ def _add_generate(sub: argparse._SubParsersAction[_Parser]) -> None:
     p.set_defaults(func=_cmd_generate)
 
 
+# ---------------------------------------------------------------- synth
+
+
+def _parse_polygon(text: str) -> list[tuple[float, float]]:
+    try:
+        pts = [tuple(float(v) for v in pair.split(",")) for pair in text.replace(" ", "").split(";") if pair]
+    except ValueError:
+        pts = []
+    if len(pts) < 3 or any(len(p) != 2 for p in pts):
+        raise UsageError(f"--region expects at least 3 points x,y;x,y;x,y in metres, got {text!r}")
+    return [(p[0], p[1]) for p in pts]
+
+
+def _scanner_from_args(args: argparse.Namespace) -> ScannerModelT:
+    from mapkit.scanner import ScannerModel, scanner_preset
+
+    if args.scanner_from is not None:
+        from mapkit.bags import scanner_from_bag
+
+        base = scanner_from_bag(args.scanner_from, args.scan_topic)
+    else:
+        base = scanner_preset(args.scanner)
+    if args.beams is None and args.fov_deg is None and args.range_min is None and args.range_max is None:
+        return base
+    beams = args.beams if args.beams is not None else base.beam_count
+    fov = math.radians(args.fov_deg) if args.fov_deg is not None else base.fov_rad
+    if beams < 1:
+        raise UsageError(f"--beams must be at least 1, got {beams}")
+    if not 0 < fov <= 2 * math.pi + 1e-9:
+        raise UsageError(f"--fov-deg must lie in (0, 360], got {math.degrees(fov):g}")
+    # fov = beams * increment (each beam covers one increment); a full circle keeps the preset's
+    # first beam, a partial one is centred on the heading
+    increment = fov / beams
+    full = abs(fov - 2 * math.pi) < 1e-9
+    start = (
+        float(base.angles_rad[0])
+        if full and base.is_full_circle
+        else (-math.pi if full else -fov / 2 + increment / 2)
+    )
+    return ScannerModel.from_increment(
+        f"{base.name} (custom)",
+        start,
+        increment,
+        beams,
+        args.range_min if args.range_min is not None else base.range_min_m,
+        args.range_max if args.range_max is not None else base.range_max_m,
+        no_return=base.no_return,
+        T_base_laser=base.T_base_laser,
+    )
+
+
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from mapkit.effects import SensorEffects
+    from mapkit.generate import bundled_map_path
+    from mapkit.occmap import load_map
+    from mapkit.sampling import region_mask_from_image, region_mask_from_polygon
+    from mapkit.synth import SynthOptions, synthesize
+    from mapkit.workspace import load_workspace, record
+
+    map_path = args.map
+    if map_path is None:
+        ws = load_workspace()
+        map_path = ws.clean_map or bundled_map_path("apartment")
+    scanner = _scanner_from_args(args)
+    effects = SensorEffects(
+        noise_sigma_m=args.noise_sigma,
+        noise_sigma_rel=args.noise_rel,
+        dropout_prob=args.dropout,
+        spurious_prob=args.spurious,
+        quantization_m=args.quantization,
+        obstacle_fraction=args.obstacles,
+    )
+    options = SynthOptions(
+        n=args.n,
+        heading=args.heading,
+        clearance_m=args.clearance,
+        unknown=args.unknown,
+        sampling="grid" if args.grid_step is not None else "uniform",
+        grid_step_m=args.grid_step,
+        val_fraction=args.val_fraction,
+        split_block_m=args.split_block,
+        effects=effects,
+        seed=args.seed,
+    )
+    m = load_map(map_path)
+    region = None
+    if args.region is not None:
+        region = region_mask_from_polygon(m, _parse_polygon(args.region))
+    if args.region_mask is not None:
+        mask = region_mask_from_image(m, args.region_mask)
+        region = mask if region is None else region & mask
+    _say(f"map     {map_path}")
+    _say(
+        f"scanner {scanner.name}: {scanner.beam_count} beams over {math.degrees(scanner.fov_rad):.1f} deg, "
+        f"{scanner.range_min_m:g}-{scanner.range_max_m:g} m"
+    )
+    _say(
+        f"heading {options.resolved_heading(scanner)}, {options.n} scans, seed {options.seed} -> {args.output}"
+    )
+    with tqdm(total=options.n, unit="scan", unit_scale=True, desc="synth", disable=args.quiet) as bar:
+
+        def progress(done: int) -> None:
+            bar.update(done - bar.n)
+
+        res = synthesize(
+            m,
+            scanner,
+            args.output,
+            options,
+            region=region,
+            force=args.force,
+            threads=args.threads,
+            progress=progress,
+        )
+    _say(
+        f"wrote   {res.path}/ ({res.n} x {res.beams} ranges) in {res.seconds:.1f} s, "
+        f"raycasting {res.rays_per_s / 1e6:.1f} M rays/s"
+    )
+    ws = record(dataset=res.path)
+    _say(f"recorded dataset in {ws.path}")
+    return 0
+
+
+def _add_synth(sub: argparse._SubParsersAction[_Parser]) -> None:
+    p = sub.add_parser(
+        "synth",
+        help="sample free-space poses and raycast scans into a dataset",
+        description="Sample poses uniformly in the free space of a map (with a clearance from walls), "
+        "raycast a scan at each for your LiDAR, and write a dataset directory: ranges.npy, poses.npy, "
+        "split.npy (random), split_spatial.npy (held-out blocks), meta.json and preview.png. The same map, "
+        "options and seed give a byte-identical ranges.npy.",
+        epilog="examples:\n"
+        "  mapkit synth --n 50000                      # bundled apartment (or the map in mapkit.yaml), paper scanner\n"
+        "  mapkit synth --map clean.yaml --n 50000 --scanner hokuyo-utm-30lx --heading uniform --seed 1 -o data/a\n"
+        "  mapkit synth --map clean.yaml --scanner-from run.mcap --obstacles 0.5 --noise-sigma 0.01 -o data/b\n"
+        "  mapkit synth --beams 720 --fov-deg 360 --range-max 12 --dropout 0.02 -o data/c",
+        formatter_class=_fmt(),
+    )
+    p.add_argument(
+        "--map",
+        type=Path,
+        help="map YAML (default: the cleaned map in mapkit.yaml, else the bundled apartment)",
+    )
+    p.add_argument("--n", type=int, default=50_000, help="number of scans (default %(default)s)")
+    p.add_argument(
+        "-o", "--output", type=Path, default=Path("dataset"), help="output directory (default %(default)s)"
+    )
+    p.add_argument("--force", action="store_true", help="replace an existing output directory")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
+    p.add_argument("--threads", type=int, help="raycasting threads (default: the idle cores)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    g = p.add_argument_group("scanner")
+    src = g.add_mutually_exclusive_group()
+    src.add_argument(
+        "--scanner",
+        default="paper",
+        metavar="PRESET",
+        help="a preset: paper, rplidar-a1, rplidar-a2, hokuyo-utm-30lx, sick-lms200, sick-lms291 "
+        "(default %(default)s)",
+    )
+    src.add_argument(
+        "--scanner-from",
+        type=Path,
+        metavar="BAG",
+        help="the model of the first sensor_msgs/LaserScan in a recorded bag (.bag, .mcap, ROS 2 dir)",
+    )
+    g.add_argument("--scan-topic", help="LaserScan topic for --scanner-from (default: the only one)")
+    g.add_argument("--beams", type=int, help="override the beam count")
+    g.add_argument(
+        "--fov-deg", type=float, help="override the field of view (degrees, centred on the heading)"
+    )
+    g.add_argument("--range-min", type=float, metavar="M", help="override the minimum range")
+    g.add_argument("--range-max", type=float, metavar="M", help="override the maximum range")
+    g = p.add_argument_group("poses and splits")
+    g.add_argument(
+        "--heading",
+        choices=["auto", "fixed", "uniform"],
+        default="auto",
+        help="fixed (the paper's canonical orientation) or uniform yaw; auto: fixed for 360 deg "
+        "scanners, uniform otherwise (default)",
+    )
+    g.add_argument(
+        "--clearance",
+        type=float,
+        default=0.2,
+        metavar="M",
+        help="minimum distance to walls (default %(default)s m)",
+    )
+    g.add_argument(
+        "--unknown", choices=["occupied", "free"], default="occupied", help="how rays treat unknown cells"
+    )
+    g.add_argument(
+        "--region", metavar="X,Y;X,Y;...", help="sample only inside this polygon (map frame, metres)"
+    )
+    g.add_argument(
+        "--region-mask", type=Path, metavar="PNG", help="sample only where this map-sized image is non-zero"
+    )
+    g.add_argument(
+        "--grid-step", type=float, metavar="M", help="poses on a regular grid of this step instead of random"
+    )
+    g.add_argument(
+        "--val-fraction",
+        type=float,
+        default=0.2,
+        help="validation share of both splits (default %(default)s)",
+    )
+    g.add_argument(
+        "--split-block",
+        type=float,
+        default=2.0,
+        metavar="M",
+        help="block size of the spatially disjoint split (default %(default)s m)",
+    )
+    g = p.add_argument_group("sensor effects (all off by default)")
+    g.add_argument("--noise-sigma", type=float, default=0.0, metavar="M", help="Gaussian range noise sigma")
+    g.add_argument(
+        "--noise-rel", type=float, default=0.0, metavar="F", help="range noise sigma proportional to range"
+    )
+    g.add_argument(
+        "--dropout", type=float, default=0.0, metavar="P", help="probability that a beam returns nothing"
+    )
+    g.add_argument(
+        "--spurious", type=float, default=0.0, metavar="P", help="probability of a spurious short return"
+    )
+    g.add_argument(
+        "--quantization", type=float, default=0.0, metavar="M", help="round ranges to multiples of this"
+    )
+    g.add_argument(
+        "--obstacles",
+        type=float,
+        default=0.0,
+        metavar="F",
+        help="fraction of scans with unmapped people and boxes near the robot",
+    )
+    p.set_defaults(func=_cmd_synth)
+
+
 # ------------------------------------------------------------------ main
 
 
@@ -371,6 +614,7 @@ def build_parser() -> _Parser:
     _add_info(sub)
     _add_clean(sub)
     _add_generate(sub)
+    _add_synth(sub)
     return parser
 
 

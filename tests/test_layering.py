@@ -23,6 +23,15 @@ CORE = [
     "mapkit.generate",
     "mapkit.workspace",
     "mapkit.cli",
+    "mapkit.threads",
+    "mapkit.scanner",
+    "mapkit.bags",
+    "mapkit.sampling",
+    "mapkit.effects",
+    "mapkit.raycast",
+    "mapkit.dataset",
+    "mapkit.preview",
+    "mapkit.synth",
 ]
 HEAVY = ("torch", "rosbags", "matplotlib", "open3d")
 

@@ -29,11 +29,15 @@ echo
 echo "== 3. clean it (mapkit clean): the tilt it must find is 6 deg"
 "$mapkit" clean apartment_slam.yaml -o apartment_slam_clean.yaml --force
 
+echo
+echo "== 4. synthesize a dataset on the bundled apartment (paper scanner: 360 beams, heading known)"
+"$mapkit" synth --map apartment.yaml --n 5000 --seed 0 -o apartment_ds --force
+
 if [ -f "$root/../shared/data/intel/intel_map.yaml" ]; then
     echo
-    echo "== 4. clean the real Intel Research Lab map from ../shared/data"
+    echo "== 5. clean the real Intel Research Lab map from ../shared/data"
     "$mapkit" clean "$root/../shared/data/intel/intel_map.yaml" -o intel_clean.yaml --force
 fi
 
 echo
-echo "demo done: pictures and maps in $root/$out/ (open *_before_after.png)"
+echo "demo done: maps, pictures and the dataset in $root/$out/ (open *_before_after.png and apartment_ds/preview.png)"

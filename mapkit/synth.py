@@ -1,0 +1,242 @@
+"""`mapkit synth`: sample free-space poses in a map and raycast a scan at each, into a dataset.
+
+One call of :func:`synthesize` does it all, streaming: poses are sampled up front (N x 3
+floats), then scans are raycast, given their sensor effects and written into a memory-mapped
+``ranges.npy`` one chunk of :data:`CHUNK_SCANS` scans at a time, so at most one chunk of rays
+is in memory whatever N is. Randomness comes from one seed split into independent streams
+(sampling, splits, and one stream per chunk for sensor effects), so the same map, options and
+seed give a byte-identical ``ranges.npy`` whatever the thread count.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mapkit import __version__
+from mapkit.dataset import FORMAT, FORMAT_VERSION
+from mapkit.effects import SensorEffects, apply_effects
+from mapkit.errors import UsageError
+from mapkit.fileio import atomic_directory, sha256_file
+from mapkit.geometry import se2_compose
+from mapkit.occmap import OccupancyMap, image_path_of
+from mapkit.raycast import Raycaster
+from mapkit.sampling import reachable_free_mask, sample_poses, split_random, split_spatial
+from mapkit.scanner import ScannerModel
+
+__all__ = ["CHUNK_SCANS", "SynthOptions", "SynthResult", "synthesize"]
+
+#: Scans raycast and written per chunk (about 6 M rays at 360 beams).
+CHUNK_SCANS = 16384
+
+_STREAM_POSES, _STREAM_SPLIT, _STREAM_SPATIAL, _STREAM_EFFECTS = 0, 1, 2, 3
+
+
+@dataclass(frozen=True)
+class SynthOptions:
+    """What to synthesize (lengths in metres)."""
+
+    n: int = 50_000
+    heading: Literal["auto", "fixed", "uniform"] = "auto"  # auto: fixed for 360° scanners, else uniform
+    fixed_yaw_rad: float = 0.0
+    clearance_m: float = 0.2
+    unknown: Literal["occupied", "free"] = "occupied"
+    sampling: Literal["uniform", "grid"] = "uniform"
+    grid_step_m: float | None = None
+    val_fraction: float = 0.2
+    split_block_m: float = 2.0
+    effects: SensorEffects = field(default_factory=SensorEffects)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.n, int) or self.n <= 0:
+            raise UsageError(f"--n must be a positive number of scans, got {self.n}")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise UsageError(f"the validation fraction must lie in (0, 1), got {self.val_fraction}")
+        if self.clearance_m < 0:
+            raise UsageError(f"clearance must be >= 0 m, got {self.clearance_m}")
+        if self.split_block_m <= 0:
+            raise UsageError(f"the split block size must be > 0 m, got {self.split_block_m}")
+        if self.heading not in ("auto", "fixed", "uniform"):
+            raise UsageError(f"heading must be auto, fixed or uniform, got {self.heading!r}")
+        if self.unknown not in ("occupied", "free"):
+            raise UsageError(f"unknown must be occupied or free, got {self.unknown!r}")
+
+    def resolved_heading(self, scanner: ScannerModel) -> Literal["fixed", "uniform"]:
+        if self.heading == "auto":
+            return "fixed" if scanner.is_full_circle else "uniform"
+        return self.heading
+
+    def as_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["effects"] = self.effects.as_dict()
+        return d
+
+
+@dataclass(frozen=True)
+class SynthResult:
+    path: Path
+    n: int
+    beams: int
+    seconds: float
+    rays_per_s: float
+    meta: dict[str, Any]
+
+
+def _rng(seed: int, stream: int, *extra: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(stream, *extra)))
+
+
+def synthesize(
+    m: OccupancyMap,
+    scanner: ScannerModel,
+    out_dir: str | Path,
+    options: SynthOptions | None = None,
+    *,
+    region: NDArray[np.bool_] | None = None,
+    force: bool = False,
+    threads: int | None = None,
+    progress: Callable[[int], None] | None = None,
+    preview_scans: int = 6,
+) -> SynthResult:
+    """Write a dataset for ``scanner`` in map ``m`` to ``out_dir`` (see :mod:`mapkit.dataset`).
+
+    ``region`` optionally restricts sampling to ``(H, W)`` allowed cells. ``progress`` is
+    called with the number of scans finished after each chunk.
+    """
+    from mapkit.preview import dataset_preview_png
+
+    opts = options or SynthOptions()
+    heading = opts.resolved_heading(scanner)
+    t0 = time.perf_counter()
+    allowed = reachable_free_mask(m, clearance_m=opts.clearance_m)
+    if region is not None:
+        allowed = allowed & region
+    poses = sample_poses(
+        m,
+        opts.n,
+        _rng(opts.seed, _STREAM_POSES),
+        clearance_m=opts.clearance_m,
+        heading=heading,
+        fixed_yaw_rad=opts.fixed_yaw_rad,
+        region=allowed,
+        method=opts.sampling,
+        grid_step_m=opts.grid_step_m,
+    )
+    n = int(poses.shape[0])
+    split = split_random(n, _rng(opts.seed, _STREAM_SPLIT), val_fraction=opts.val_fraction)
+    split_sp = split_spatial(
+        poses, m, _rng(opts.seed, _STREAM_SPATIAL), val_fraction=opts.val_fraction, block_m=opts.split_block_m
+    )
+    angles = scanner.angles_array()
+    caster = Raycaster(m, unknown=opts.unknown)
+    T_base_laser = scanner.T_base_laser.as_array()
+    meta = _meta(m, scanner, opts, heading, n, split, split_sp)
+    cast_s = 0.0
+    with atomic_directory(Path(out_dir), force=force) as tmp:
+        ranges = np.lib.format.open_memmap(
+            tmp / "ranges.npy", mode="w+", dtype=np.float32, shape=(n, len(angles))
+        )
+        for chunk, start in enumerate(range(0, n, CHUNK_SCANS)):
+            stop = min(n, start + CHUNK_SCANS)
+            laser = se2_compose(poses[start:stop], T_base_laser)
+            tc = time.perf_counter()
+            raw = caster.cast(laser, angles, scanner.range_max_m, threads=threads)
+            cast_s += time.perf_counter() - tc
+            if not opts.effects.is_noop():
+                raw = apply_effects(
+                    raw,
+                    laser,
+                    angles,
+                    m,
+                    opts.effects,
+                    _rng(opts.seed, _STREAM_EFFECTS, chunk),
+                    range_min_m=scanner.range_min_m,
+                    range_max_m=scanner.range_max_m,
+                )
+            ranges[start:stop] = scanner.encode_no_return(raw)
+            if progress is not None:
+                progress(stop)
+        ranges.flush()
+        preview = dataset_preview_png(m, poses, np.asarray(ranges[:preview_scans]), scanner, preview_scans)
+        del ranges
+        np.save(tmp / "poses.npy", poses)
+        np.save(tmp / "split.npy", split)
+        np.save(tmp / "split_spatial.npy", split_sp)
+        (tmp / "preview.png").write_bytes(preview)
+        seconds = time.perf_counter() - t0
+        meta["timing"] = {
+            "seconds": seconds,
+            "raycast_seconds": cast_s,
+            "rays_per_s": n * len(angles) / max(cast_s, 1e-9),
+        }
+        (tmp / "meta.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
+    return SynthResult(
+        path=Path(out_dir),
+        n=n,
+        beams=len(angles),
+        seconds=seconds,
+        rays_per_s=n * len(angles) / max(cast_s, 1e-9),
+        meta=meta,
+    )
+
+
+def _meta(
+    m: OccupancyMap,
+    scanner: ScannerModel,
+    opts: SynthOptions,
+    heading: str,
+    n: int,
+    split: NDArray[np.uint8],
+    split_sp: NDArray[np.uint8],
+) -> dict[str, Any]:
+    map_info: dict[str, Any] = {
+        "path": str(m.source_path.resolve()) if m.source_path else None,
+        "size_px": [m.width_px, m.height_px],
+        "resolution_m": m.resolution_m,
+        "origin": [m.origin.x_m, m.origin.y_m, m.origin.yaw_rad],
+        "grid_sha256": _grid_sha256(m),
+    }
+    if m.source_path is not None:
+        map_info["yaml_sha256"] = sha256_file(m.source_path)
+        map_info["image_sha256"] = sha256_file(image_path_of(m.source_path))
+    if "T_clean_source" in m.mapkit_meta:
+        map_info["T_clean_source"] = list(m.mapkit_meta["T_clean_source"])
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "tool": f"mapkit {__version__}",
+        "n": n,
+        "beams": scanner.beam_count,
+        "scanner": scanner.as_dict(),
+        "map": map_info,
+        "options": {**opts.as_dict(), "heading_resolved": heading},
+        "seed": opts.seed,
+        "splits": {
+            "split.npy": {"kind": "random", "train": int((split == 0).sum()), "val": int((split == 1).sum())},
+            "split_spatial.npy": {
+                "kind": "spatial",
+                "block_m": opts.split_block_m,
+                "train": int((split_sp == 0).sum()),
+                "val": int((split_sp == 1).sum()),
+            },
+        },
+        "frames": "poses.npy holds T_map_base; each scan was taken from T_map_base * scanner.T_base_laser",
+    }
+
+
+def _grid_sha256(m: OccupancyMap) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    h.update(np.asarray(m.grid.shape, dtype=np.int64).tobytes())
+    h.update(m.grid.tobytes())
+    h.update(np.asarray([m.resolution_m, m.origin.x_m, m.origin.y_m, m.origin.yaw_rad]).tobytes())
+    return h.hexdigest()
