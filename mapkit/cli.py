@@ -605,7 +605,7 @@ def build_parser() -> _Parser:
         description="mapkit: stateless robot localization from one 2D LiDAR scan in a known map. "
         "Pipeline: map_server map -> mapkit clean -> mapkit synth -> mapkit train -> evaluate.",
         epilog="examples:\n  mapkit generate -o apartment.yaml\n  mapkit clean map.yaml\n"
-        "  mapkit info map_clean.yaml\n\n"
+        "  mapkit info map_clean.yaml\n  mapkit synth --n 50000\n\n"
         "Run 'mapkit COMMAND --help' for a command's options.",
         formatter_class=_fmt(),
     )
