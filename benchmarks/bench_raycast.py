@@ -90,8 +90,12 @@ def main() -> None:
     caster.cast(poses[:16], angles, RANGE_MAX_M)  # compile, or load numba's cache
     warmup_s = time.perf_counter() - t0
 
-    # mapkit as a user gets it: threads chosen from the free cores right now
-    threads = choose_threads()
+    # Pinned to the cores this process may use (the target is "2 cores"), not chosen by
+    # load: the 1-minute load average lags, so work that just ended (a previous benchmark)
+    # would make choose_threads() pick one thread. What choose_threads() would pick now is
+    # recorded beside it, and 1- and 2-thread rates are measured below in any case.
+    threads = available_cores()
+    auto_threads = choose_threads()
     load_at = load()
     best, runs, ranges = best_of(3, lambda: caster.cast(poses, angles, RANGE_MAX_M, threads=threads))
     mapkit_rps = rays / best
@@ -164,6 +168,8 @@ def main() -> None:
         "mapkit": {
             "backend": caster.backend,
             "threads": threads,
+            "threads_policy": "pinned to the available cores",
+            "threads_choose_threads_would_pick": auto_threads,
             "rays_per_s": mapkit_rps,
             "best_s": best,
             "runs_s": runs,
