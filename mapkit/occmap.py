@@ -59,6 +59,7 @@ __all__ = [
     "classify_occupancy",
     "decode_pixels",
     "image_path_of",
+    "imread_unchanged",
     "load_map",
     "save_map",
 ]
@@ -391,15 +392,21 @@ def _pil_channels(im: Any) -> tuple[NDArray[np.float64], NDArray[np.float64] | N
     return a[..., :3], a[..., 3]
 
 
-def _cv2_channels(image_path: Path, where: str) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
+def imread_unchanged(path: str | Path) -> NDArray[Any] | None:
+    """``cv2.imread(path, IMREAD_UNCHANGED)`` without OpenCV's log lines; ``None`` if unreadable."""
     import cv2
 
     previous = cv2.utils.logging.getLogLevel()
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
     try:
-        raw = cv2.imread(str(image_path), cv2.IMREAD_UNCHANGED)
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     finally:
         cv2.utils.logging.setLogLevel(previous)
+    return None if img is None else np.asarray(img)
+
+
+def _cv2_channels(image_path: Path, where: str) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
+    raw = imread_unchanged(image_path)
     if raw is None:
         raise MapFormatError(f"{where}: not an image format mapkit can read")
     scale = 1.0 if raw.dtype == np.uint16 else 257.0

@@ -63,7 +63,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from mapkit.errors import UsageError
 from mapkit.geometry import wrap_angle
-from mapkit.occmap import OccupancyMap
+from mapkit.occmap import OccupancyMap, imread_unchanged
 
 __all__ = [
     "SPLIT_TRAIN",
@@ -397,17 +397,10 @@ def region_mask_from_image(m: OccupancyMap, path: str | Path) -> NDArray[np.bool
     Raises:
         UsageError: the file is missing or unreadable, or its size differs from the map's.
     """
-    import cv2
-
     p = Path(path)
     if not p.is_file():
         raise UsageError(f"region mask {p}: no such file")
-    previous = cv2.utils.logging.getLogLevel()
-    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
-    try:
-        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-    finally:
-        cv2.utils.logging.setLogLevel(previous)
+    img = imread_unchanged(p)
     if img is None:
         raise UsageError(f"region mask {p}: not an image OpenCV can read")
     a = np.asarray(img)
