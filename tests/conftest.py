@@ -21,6 +21,21 @@ def shared_path(*parts: str) -> Path:
     return p
 
 
+def fill_world_rect(
+    m: OccupancyMap, g: np.ndarray, x0: float, y0: float, x1: float, y1: float, v: int
+) -> None:
+    """Fill the world rectangle [x0, x1] x [y0, y1] (m, map frame, origin yaw 0) of grid ``g`` with ``v``."""
+    uv = np.round(m.world_to_grid(np.array([[x0, y1], [x1, y0]]))).astype(int)
+    (c0, r0), (c1, r1) = uv
+    g[r0:r1, c0:c1] = v
+
+
+def cell_value(m: OccupancyMap, x: float, y: float) -> int:
+    """The grid value at map-frame point ``(x, y)``."""
+    r, c = m.world_to_cell(np.array([x, y]))
+    return int(m.grid[int(r), int(c)])
+
+
 def box_map(
     width_px: int = 40,
     height_px: int = 30,

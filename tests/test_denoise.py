@@ -17,6 +17,7 @@ from mapkit.errors import UsageError
 from mapkit.geometry import Pose2D
 from mapkit.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap, load_map
 from mapkit.steps import to_trinary
+from tests.conftest import cell_value, fill_world_rect
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -31,18 +32,6 @@ def _blank(width_px: int = 320, height_px: int = 260, value: int = UNKNOWN, res:
     return OccupancyMap(grid=np.full((height_px, width_px), value, np.int8), resolution_m=res, origin=ORIGIN)
 
 
-def _rect(m: OccupancyMap, g: NDArray[np.int8], x0: float, y0: float, x1: float, y1: float, v: int) -> None:
-    """Fill the world rectangle [x0, x1] x [y0, y1] (m, map frame) with ``v``."""
-    uv = np.round(m.world_to_grid(np.array([[x0, y1], [x1, y0]]))).astype(int)
-    (c0, r0), (c1, r1) = uv
-    g[r0:r1, c0:c1] = v
-
-
-def _cell(m: OccupancyMap, x: float, y: float) -> int:
-    r, c = m.world_to_cell(np.array([x, y]))
-    return int(m.grid[int(r), int(c)])
-
-
 def apartment(background: int = UNKNOWN) -> OccupancyMap:
     """Three rooms in a 10 x 9 m building (walls 0.1 m), 0.05 m/px, origin (-3, 0.5).
 
@@ -53,17 +42,17 @@ def apartment(background: int = UNKNOWN) -> OccupancyMap:
     """
     m = _blank(value=background)
     g = m.grid.copy()
-    _rect(m, g, 0, 2, 10, 11, OCCUPIED)
-    _rect(m, g, 0.1, 5.0, 4.95, 10.9, FREE)  # room A
-    _rect(m, g, 5.05, 2.1, 9.9, 10.9, FREE)  # room B
-    _rect(m, g, 0.1, 2.1, 4.95, 3.5, FREE)  # room C
-    _rect(m, g, 2.0, 3.5, 2.8, 5.0, FREE)  # corridor A-C
-    _rect(m, g, 0.1, 3.6, 1.9, 4.9, UNKNOWN)  # unmapped space beside the corridor
-    _rect(m, g, 2.9, 3.6, 4.95, 4.9, UNKNOWN)
-    _rect(m, g, 4.95, 6.0, 5.05, 6.8, FREE)  # doorway A-B
-    _rect(m, g, 9.9, 5.0, 10.0, 5.8, FREE)  # exterior door
-    _rect(m, g, 1.5, 10.9, 3.0, 11.0, FREE)  # window
-    _rect(m, g, 2.1, 11.0, 2.4, 13.0, FREE)  # spike
+    fill_world_rect(m, g, 0, 2, 10, 11, OCCUPIED)
+    fill_world_rect(m, g, 0.1, 5.0, 4.95, 10.9, FREE)  # room A
+    fill_world_rect(m, g, 5.05, 2.1, 9.9, 10.9, FREE)  # room B
+    fill_world_rect(m, g, 0.1, 2.1, 4.95, 3.5, FREE)  # room C
+    fill_world_rect(m, g, 2.0, 3.5, 2.8, 5.0, FREE)  # corridor A-C
+    fill_world_rect(m, g, 0.1, 3.6, 1.9, 4.9, UNKNOWN)  # unmapped space beside the corridor
+    fill_world_rect(m, g, 2.9, 3.6, 4.95, 4.9, UNKNOWN)
+    fill_world_rect(m, g, 4.95, 6.0, 5.05, 6.8, FREE)  # doorway A-B
+    fill_world_rect(m, g, 9.9, 5.0, 10.0, 5.8, FREE)  # exterior door
+    fill_world_rect(m, g, 1.5, 10.9, 3.0, 11.0, FREE)  # window
+    fill_world_rect(m, g, 2.1, 11.0, 2.4, 13.0, FREE)  # spike
     fan = m.world_to_grid(np.array([[10.0, 5.0], [10.0, 5.8], [12.5, 6.9], [12.5, 3.9]]))
     cv2.fillPoly(g, [np.round(fan - 0.5).astype(np.int32)], int(FREE))
     return m.with_grid(g)
@@ -71,7 +60,7 @@ def apartment(background: int = UNKNOWN) -> OccupancyMap:
 
 def _world_mask(m: OccupancyMap, x0: float, y0: float, x1: float, y1: float) -> NDArray[np.bool_]:
     mask = np.zeros(m.grid.shape, dtype=np.int8)
-    _rect(m, mask, x0, y0, x1, y1, 1)
+    fill_world_rect(m, mask, x0, y0, x1, y1, 1)
     return mask.astype(bool)
 
 
@@ -203,7 +192,7 @@ def test_leaks_fan_and_spike_become_unknown_rooms_stay() -> None:
     inside_free = m.free_mask & ~outside
     assert (out.free_mask[inside_free]).mean() > 0.995
     for x, y in [(2.5, 8.0), (7.5, 6.0), (2.5, 2.8), (2.4, 4.2), (2.4, 4.95), (2.4, 3.55), (5.0, 6.4)]:
-        assert _cell(out, x, y) == FREE, (x, y)
+        assert cell_value(out, x, y) == FREE, (x, y)
     assert (out.grid[m.occupied_mask] == OCCUPIED).all()
     assert rep.name == "leaks"
     assert rep.details["regions_kept"] == 1
@@ -216,8 +205,8 @@ def test_leaks_fan_and_spike_become_unknown_rooms_stay() -> None:
 def test_leaks_drop_the_walls_seen_only_through_a_leak() -> None:
     m = apartment()
     g = m.grid.copy()
-    _rect(m, g, 12.4, 3.9, 12.5, 6.9, OCCUPIED)  # hits at the far end of the fan
-    _rect(m, g, 12.6, 8.0, 12.7, 8.5, OCCUPIED)  # a wall piece never next to kept free space
+    fill_world_rect(m, g, 12.4, 3.9, 12.5, 6.9, OCCUPIED)  # hits at the far end of the fan
+    fill_world_rect(m, g, 12.6, 8.0, 12.7, 8.5, OCCUPIED)  # a wall piece never next to kept free space
     out, rep = remove_leaks(m.with_grid(g))
     assert not (out.occupied_mask & ~_world_mask(m, 0, 2, 10, 11)).any()
     assert (out.grid[m.occupied_mask] == OCCUPIED).all()  # the building's walls stay
@@ -227,7 +216,7 @@ def test_leaks_drop_the_walls_seen_only_through_a_leak() -> None:
 def test_leaks_after_the_door_is_closed_drop_the_fan_as_a_region() -> None:
     m = apartment()
     g = m.grid.copy()
-    _rect(m, g, 9.9, 5.0, 10.0, 5.8, OCCUPIED)
+    fill_world_rect(m, g, 9.9, 5.0, 10.0, 5.8, OCCUPIED)
     out, rep = remove_leaks(m.with_grid(g))
     assert not (out.free_mask & ~_world_mask(m, 0, 2, 10, 11)).any()
     assert rep.details["regions_removed"] >= 1 and rep.details["regions_m2"] > 4.0
@@ -237,27 +226,27 @@ def _two_rooms(second_room_m: float, walled: bool) -> OccupancyMap:
     """A 5 x 5 m room and a separate square room (walled or bounded by unknown) 2 m east."""
     m = _blank(260, 160)
     g = m.grid.copy()
-    _rect(m, g, 0, 2, 5, 7, OCCUPIED)
-    _rect(m, g, 0.1, 2.1, 4.9, 6.9, FREE)
+    fill_world_rect(m, g, 0, 2, 5, 7, OCCUPIED)
+    fill_world_rect(m, g, 0.1, 2.1, 4.9, 6.9, FREE)
     s = second_room_m
     if walled:
-        _rect(m, g, 7, 2, 7.2 + s, 2.2 + s, OCCUPIED)
-    _rect(m, g, 7.1, 2.1, 7.1 + s, 2.1 + s, FREE)
+        fill_world_rect(m, g, 7, 2, 7.2 + s, 2.2 + s, OCCUPIED)
+    fill_world_rect(m, g, 7.1, 2.1, 7.1 + s, 2.1 + s, FREE)
     return m.with_grid(g)
 
 
 def test_leaks_keep_separate_walled_rooms_above_the_area_threshold() -> None:
     big = _two_rooms(2.5, walled=True)  # 6.25 m²
     out, rep = remove_leaks(big)
-    assert _cell(out, 8.0, 3.0) == FREE and rep.details["regions_kept"] == 2
+    assert cell_value(out, 8.0, 3.0) == FREE and rep.details["regions_kept"] == 2
     small = _two_rooms(1.5, walled=True)  # 2.25 m²
-    assert _cell(remove_leaks(small)[0], 8.0, 3.0) == UNKNOWN
-    assert _cell(remove_leaks(small, min_region_area_m2=2.0)[0], 8.0, 3.0) == FREE
-    assert _cell(remove_leaks(small, keep_regions=2)[0], 8.0, 3.0) == FREE
+    assert cell_value(remove_leaks(small)[0], 8.0, 3.0) == UNKNOWN
+    assert cell_value(remove_leaks(small, min_region_area_m2=2.0)[0], 8.0, 3.0) == FREE
+    assert cell_value(remove_leaks(small, keep_regions=2)[0], 8.0, 3.0) == FREE
     open_blob = _two_rooms(2.5, walled=False)  # free space bounded by unknown
-    assert _cell(remove_leaks(open_blob)[0], 8.0, 3.0) == UNKNOWN
+    assert cell_value(remove_leaks(open_blob)[0], 8.0, 3.0) == UNKNOWN
     out1, rep1 = remove_leaks(big, keep_regions=1)
-    assert _cell(out1, 8.0, 3.0) == UNKNOWN and _cell(out1, 2.0, 4.0) == FREE
+    assert cell_value(out1, 8.0, 3.0) == UNKNOWN and cell_value(out1, 2.0, 4.0) == FREE
     assert rep1.details["regions_kept"] == 1 and rep1.details["regions_removed"] == 1
 
 
@@ -271,13 +260,13 @@ def test_leaks_background_read_as_free_becomes_unknown() -> None:
         resolution_m=RES,
         origin=Pose2D(ORIGIN.x_m - pad * RES, ORIGIN.y_m - pad * RES, 0.0),
     )
-    assert _cell(m, 2.5, 8.0) == FREE and _cell(m, 0.05, 8.0) == OCCUPIED
+    assert cell_value(m, 2.5, 8.0) == FREE and cell_value(m, 0.05, 8.0) == OCCUPIED
     out, rep = remove_leaks(m)
     assert rep.details["background_m2"] > 100
     for x, y in [(-2.5, 1.0), (12.5, 13.0), (-2.0, 8.0), (12.0, 1.0), (5.0, 13.2), (-7.0, 15.0)]:
-        assert _cell(out, x, y) == UNKNOWN, (x, y)
+        assert cell_value(out, x, y) == UNKNOWN, (x, y)
     for x, y in [(2.5, 8.0), (7.5, 6.0), (2.5, 2.8), (2.4, 4.2)]:
-        assert _cell(out, x, y) == FREE, (x, y)
+        assert cell_value(out, x, y) == FREE, (x, y)
     inside = _world_mask(m, 0, 2, 10, 11)
     assert out.free_mask[inside & m.free_mask].mean() > 0.99
 
@@ -297,7 +286,7 @@ def test_leaks_background_also_found_inside_a_rotation_canvas() -> None:
     out, rep = remove_leaks(m)
     assert rep.details["background_m2"] > 100
     for x, y in [(-2.5, 1.0), (12.5, 13.0), (-2.0, 8.0), (12.0, 1.0), (5.0, 13.2)]:
-        assert _cell(out, x, y) == UNKNOWN, (x, y)
+        assert cell_value(out, x, y) == UNKNOWN, (x, y)
     inside = _world_mask(m, 0, 2, 10, 11)
     assert out.free_mask[inside & m.free_mask].mean() > 0.99
 
@@ -306,10 +295,10 @@ def test_leaks_never_eat_a_map_without_walls() -> None:
     # free space bounded only by unknown (no wall evidence): only spikes and stray regions go
     m = _blank(200, 200)
     g = m.grid.copy()
-    _rect(m, g, -2, 3, 4, 9, FREE)
-    _rect(m, g, 4, 5.8, 6, 6.0, FREE)  # 0.2 m spike
+    fill_world_rect(m, g, -2, 3, 4, 9, FREE)
+    fill_world_rect(m, g, 4, 5.8, 6, 6.0, FREE)  # 0.2 m spike
     out, rep = remove_leaks(m.with_grid(g))
-    assert _cell(out, 1.0, 6.0) == FREE and _cell(out, 5.5, 5.9) == UNKNOWN
+    assert cell_value(out, 1.0, 6.0) == FREE and cell_value(out, 5.5, 5.9) == UNKNOWN
     assert out.free_mask.sum() > 0.98 * (g == FREE).sum()
     assert rep.details["fans"] == 0
 

@@ -16,6 +16,7 @@ from mapkit.errors import UsageError
 from mapkit.geometry import Pose2D
 from mapkit.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap, load_map
 from mapkit.steps import to_trinary
+from tests.conftest import cell_value, fill_world_rect
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -32,18 +33,6 @@ def _blank(
     return OccupancyMap(grid=np.full((height_px, width_px), value, np.int8), resolution_m=RES, origin=origin)
 
 
-def _rect(m: OccupancyMap, g: NDArray[np.int8], x0: float, y0: float, x1: float, y1: float, v: int) -> None:
-    """Fill the world rectangle [x0, x1] x [y0, y1] (m, map frame, yaw 0) with ``v``."""
-    uv = np.round(m.world_to_grid(np.array([[x0, y1], [x1, y0]]))).astype(int)
-    (c0, r0), (c1, r1) = uv
-    g[r0:r1, c0:c1] = v
-
-
-def _cell(m: OccupancyMap, x: float, y: float) -> int:
-    r, c = m.world_to_cell(np.array([x, y]))
-    return int(m.grid[int(r), int(c)])
-
-
 def apartment(*, exterior_door_m: float = 0.8) -> OccupancyMap:
     """Three rooms in a 10 x 9 m building (walls 0.1 m), 0.05 m/px, origin (-3, 0.5).
 
@@ -55,18 +44,18 @@ def apartment(*, exterior_door_m: float = 0.8) -> OccupancyMap:
     """
     m = _blank()
     g = m.grid.copy()
-    _rect(m, g, 0, 2, 10, 11, OCCUPIED)
-    _rect(m, g, 0.1, 5.0, 4.95, 10.9, FREE)  # room A
-    _rect(m, g, 5.05, 2.1, 9.9, 10.9, FREE)  # room B
-    _rect(m, g, 0.1, 2.1, 4.95, 3.5, FREE)  # room C
-    _rect(m, g, 2.0, 3.5, 2.8, 5.0, FREE)  # corridor A-C
-    _rect(m, g, 0.1, 3.6, 1.9, 4.9, UNKNOWN)  # unmapped space beside the corridor
-    _rect(m, g, 2.9, 3.6, 4.95, 4.9, UNKNOWN)
-    _rect(m, g, 4.95, 6.0, 5.05, 6.8, FREE)  # doorway A-B
+    fill_world_rect(m, g, 0, 2, 10, 11, OCCUPIED)
+    fill_world_rect(m, g, 0.1, 5.0, 4.95, 10.9, FREE)  # room A
+    fill_world_rect(m, g, 5.05, 2.1, 9.9, 10.9, FREE)  # room B
+    fill_world_rect(m, g, 0.1, 2.1, 4.95, 3.5, FREE)  # room C
+    fill_world_rect(m, g, 2.0, 3.5, 2.8, 5.0, FREE)  # corridor A-C
+    fill_world_rect(m, g, 0.1, 3.6, 1.9, 4.9, UNKNOWN)  # unmapped space beside the corridor
+    fill_world_rect(m, g, 2.9, 3.6, 4.95, 4.9, UNKNOWN)
+    fill_world_rect(m, g, 4.95, 6.0, 5.05, 6.8, FREE)  # doorway A-B
     top = 5.0 + exterior_door_m
-    _rect(m, g, 9.9, 5.0, 10.0, top, FREE)  # exterior door
-    _rect(m, g, 1.5, 10.9, 3.0, 11.0, FREE)  # window
-    _rect(m, g, 2.1, 11.0, 2.4, 13.0, FREE)  # spike
+    fill_world_rect(m, g, 9.9, 5.0, 10.0, top, FREE)  # exterior door
+    fill_world_rect(m, g, 1.5, 10.9, 3.0, 11.0, FREE)  # window
+    fill_world_rect(m, g, 2.1, 11.0, 2.4, 13.0, FREE)  # spike
     fan = m.world_to_grid(np.array([[10.0, 5.0], [10.0, top], [12.5, top + 1.1], [12.5, 3.9]]))
     cv2.fillPoly(g, [np.round(fan - 0.5).astype(np.int32)], int(FREE))
     return m.with_grid(g)
@@ -120,8 +109,8 @@ def test_close_segments_thickness_is_in_metres() -> None:
     out, rep, _ = close_segments(m, [(1.0, 2.5, 4.0, 2.5)], thickness_m=0.25)
     assert rep.details["thickness_px"] == 5
     for y, expected in [(2.5, OCCUPIED), (2.41, OCCUPIED), (2.59, OCCUPIED), (2.7, FREE), (2.3, FREE)]:
-        assert _cell(out, 2.5, y) == expected, y
-    assert _cell(out, 0.8, 2.5) == FREE
+        assert cell_value(out, 2.5, y) == expected, y
+    assert cell_value(out, 0.8, 2.5) == FREE
 
 
 def test_close_segments_checks_its_input() -> None:
@@ -153,12 +142,12 @@ def test_exterior_doorway_is_closed_and_reported_in_world_coordinates() -> None:
     assert d.width_m == pytest.approx(0.8, abs=RES)
     np.testing.assert_allclose(_ends(d), [[9.95, 5.0], [9.95, 5.8]], atol=RES)
     for y in np.arange(5.025, 5.8, RES):
-        assert _cell(out, 9.925, y) == OCCUPIED and _cell(out, 9.975, y) == OCCUPIED, y
+        assert cell_value(out, 9.925, y) == OCCUPIED and cell_value(out, 9.975, y) == OCCUPIED, y
     # everything else is as it was: the doorway between rooms, the corridor, the 1.5 m window
     changed = out.grid != m.grid
     assert rep.pixels_changed == int(changed.sum()) == 2 * 16
     for x, y in [(5.0, 6.4), (2.4, 4.95), (2.4, 3.55), (2.4, 4.2), (2.25, 10.95), (1.6, 10.95)]:
-        assert _cell(out, x, y) == FREE, (x, y)
+        assert cell_value(out, x, y) == FREE, (x, y)
 
 
 def test_interior_doorways_are_closed_on_request_but_corridors_stay_open() -> None:
@@ -168,10 +157,10 @@ def test_interior_doorways_are_closed_on_request_but_corridors_stay_open() -> No
     inner = [d for d in doors if abs(d.x1_m - 5.0) < 0.2]
     assert len(inner) == 1
     np.testing.assert_allclose(_ends(inner[0]), [[5.0, 6.0], [5.0, 6.8]], atol=RES)
-    assert _cell(out, 5.0, 6.4) == OCCUPIED
+    assert cell_value(out, 5.0, 6.4) == OCCUPIED
     # the 0.8 m corridor is narrower than a door but is not one: its mouths stay open
     for x, y in [(2.4, 4.95), (2.4, 3.55), (2.1, 4.2), (2.7, 4.2)]:
-        assert _cell(out, x, y) == FREE, (x, y)
+        assert cell_value(out, x, y) == FREE, (x, y)
     n, _ = cv2.connectedComponents((out.grid == FREE).astype(np.uint8), connectivity=4)
     assert n - 1 == 3  # rooms A+C (with the corridor and the spike), room B, the fan
 
@@ -187,9 +176,9 @@ def test_gaps_wider_than_a_door_stay_open() -> None:
 def test_cracks_are_closed_but_not_listed_as_doors() -> None:
     m = apartment()
     g = m.grid.copy()
-    _rect(m, g, 0.0, 8.0, 0.1, 8.05, FREE)  # a one-cell crack in A's west wall
+    fill_world_rect(m, g, 0.0, 8.0, 0.1, 8.05, FREE)  # a one-cell crack in A's west wall
     out, rep, doors = close_doorways(m.with_grid(g))
-    assert _cell(out, 0.05, 8.025) == OCCUPIED
+    assert cell_value(out, 0.05, 8.025) == OCCUPIED
     assert rep.details["cracks"] == 1 and len(doors) == 1
 
 
@@ -198,10 +187,10 @@ def test_a_wall_stub_next_to_a_corridor_is_not_a_door() -> None:
     # corridor's width where the corridor meets it: not to be closed
     m = _blank(200, 120, origin=Pose2D())
     g = m.grid.copy()
-    _rect(m, g, 0.5, 1.0, 9.5, 5.0, OCCUPIED)
-    _rect(m, g, 0.6, 1.1, 4.0, 4.9, FREE)  # room west
-    _rect(m, g, 4.0, 2.6, 8.0, 3.4, FREE)  # corridor 0.8 m wide, 4 m long
-    _rect(m, g, 8.0, 1.1, 9.4, 4.9, FREE)  # room east
+    fill_world_rect(m, g, 0.5, 1.0, 9.5, 5.0, OCCUPIED)
+    fill_world_rect(m, g, 0.6, 1.1, 4.0, 4.9, FREE)  # room west
+    fill_world_rect(m, g, 4.0, 2.6, 8.0, 3.4, FREE)  # corridor 0.8 m wide, 4 m long
+    fill_world_rect(m, g, 8.0, 1.1, 9.4, 4.9, FREE)  # room east
     for interior in (False, True):
         _out, rep, doors = close_doorways(m.with_grid(g), interior=interior)
         assert doors == [] and rep.pixels_changed == 0, interior
@@ -222,9 +211,9 @@ def test_closing_the_door_makes_the_fan_a_region_that_leaks_drop() -> None:
     closed, _, _ = close_doorways(m)
     out, _rep = remove_leaks(closed)
     outside = np.ones(m.grid.shape, dtype=bool)
-    _rect(m, outside.view(np.int8), 0, 2, 10, 11, 0)
+    fill_world_rect(m, outside.view(np.int8), 0, 2, 10, 11, 0)
     assert not (out.free_mask & outside).any()
-    assert _cell(out, 7.5, 6.0) == FREE and _cell(out, 2.5, 8.0) == FREE
+    assert cell_value(out, 7.5, 6.0) == FREE and cell_value(out, 2.5, 8.0) == FREE
 
 
 # ============================================================ real maps
