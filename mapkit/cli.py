@@ -596,6 +596,119 @@ def _add_synth(sub: argparse._SubParsersAction[_Parser]) -> None:
     p.set_defaults(func=_cmd_synth)
 
 
+# ---------------------------------------------------------------- train
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from mapkit.threads import choose_threads
+    from mapkit.train.loop import TrainConfig, last_path, train
+    from mapkit.workspace import load_workspace, record
+
+    dataset = args.dataset
+    if dataset is None:
+        dataset = load_workspace().dataset
+        if dataset is None:
+            raise UsageError(
+                "no dataset given and none recorded in mapkit.yaml: mapkit train DATASET -o model.pt"
+            )
+    out: Path = args.output
+    if args.resume and args.force:
+        raise UsageError("--resume and --force do not go together (--force starts over)")
+    if args.resume:
+        if not last_path(out).exists():
+            raise UsageError(f"--resume: {last_path(out)} does not exist (nothing to resume)")
+    elif (out.exists() or last_path(out).exists()) and not args.force:
+        raise UsageError(f"{out}: already exists (use --force to overwrite or --resume to continue)")
+    if args.threads is not None and args.threads < 1:
+        raise UsageError(f"--threads must be >= 1, got {args.threads}")
+    config = TrainConfig.preset_config(
+        args.preset,
+        epochs=args.epochs,
+        time_budget_min=args.time_budget_min,
+        split=args.split,
+        seed=args.seed,
+        device=args.device,
+        threads=choose_threads(args.threads),
+    )
+    if args.resume:
+        # The saved config wins; only what was given here changes it.
+        over = {
+            "device": args.device,
+            "threads": config.threads,
+            "epochs": args.epochs,
+            "time_budget_min": args.time_budget_min,
+        }
+        from mapkit.train.checkpoint import load_checkpoint
+
+        saved = TrainConfig(**load_checkpoint(last_path(out))["train_config"])
+        config = TrainConfig(
+            **{
+                **{k: getattr(saved, k) for k in saved.__dataclass_fields__},
+                **{k: v for k, v in over.items() if v is not None},
+            }
+        )
+    _say(f"dataset {dataset}")
+    _say(
+        f"preset  {config.preset}: {config.epochs} epochs"
+        + (f", budget {config.time_budget_min:g} min" if config.time_budget_min else "")
+        + f", batch {config.batch_size}, {config.optimizer} lr {config.lr:g}, split {config.split}, "
+        f"seed {config.seed}, {config.threads} threads"
+        + (f", resuming from {last_path(out)}" if args.resume else "")
+    )
+    res = train(dataset, out, config, resume=args.resume, progress=not args.quiet)
+    f = res.final
+    _say(
+        f"trained {res.epochs} epochs ({res.stopped}) in {res.seconds:.1f} s, {res.samples_per_s:.0f} samples/s; "
+        f"best val mean {res.best_val_m * 100:.2f} cm; last: mean {f.get('val_mean_m', math.nan) * 100:.2f} cm, "
+        f"median {f.get('val_median_m', math.nan) * 100:.2f}, p90 {f.get('val_p90_m', math.nan) * 100:.2f}, "
+        f"p99 {f.get('val_p99_m', math.nan) * 100:.2f} cm"
+    )
+    _say(f"wrote   {res.best_path} (best), {res.last_path} (last), {res.history_path}")
+    ws = record(model=res.best_path)
+    _say(f"recorded model in {ws.path}")
+    return 0
+
+
+def _add_train(sub: argparse._SubParsersAction[_Parser]) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train the pose network on a synth dataset",
+        description="Train the pose network (the paper's residual 1D CNN) on a `mapkit synth` dataset. "
+        "Writes the best checkpoint to -o, the latest to its .last.pt sibling (what --resume continues) "
+        "and the per-epoch history to its .history.json sibling, every epoch and atomically. Validation "
+        "reports mean, median, p90 and p99 position error in metres. Heading known (the paper's setting).",
+        epilog="examples:\n"
+        "  mapkit train -o model.pt                          # the dataset in mapkit.yaml, fast preset\n"
+        "  mapkit train data/apartment -o model.pt --time-budget-min 15\n"
+        "  mapkit train data/apartment -o paper.pt --preset paper --device cuda\n"
+        "  mapkit train data/apartment -o model.pt --resume  # continue a killed run",
+        formatter_class=_fmt(),
+    )
+    p.add_argument(
+        "dataset", nargs="?", type=Path, help="dataset directory (default: the one in mapkit.yaml)"
+    )
+    p.add_argument(
+        "-o", "--output", type=Path, default=Path("model.pt"), help="checkpoint (default %(default)s)"
+    )
+    p.add_argument(
+        "--preset",
+        choices=["fast", "paper"],
+        default="fast",
+        help="fast: AdamW, batch 128, one-cycle, a smaller network (default); paper: the paper's recipe "
+        "(Adam lr 1e-3, batch 50, MSE, 500 epochs)",
+    )
+    p.add_argument("--epochs", type=int, help="number of epochs (default: the preset's)")
+    p.add_argument("--time-budget-min", type=float, metavar="M", help="stop after M minutes of training")
+    p.add_argument("--split", choices=["random", "spatial"], default="random", help="validation split")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto", help="default %(default)s")
+    p.add_argument("--threads", type=int, help="torch CPU threads (default: the idle cores)")
+    p.add_argument("--resume", action="store_true", help="continue from the .last.pt checkpoint")
+    p.add_argument("--force", action="store_true", help="overwrite an existing checkpoint")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_train)
+
+
 # ------------------------------------------------------------------ main
 
 
@@ -615,6 +728,7 @@ def build_parser() -> _Parser:
     _add_clean(sub)
     _add_generate(sub)
     _add_synth(sub)
+    _add_train(sub)
     return parser
 
 

@@ -1,0 +1,341 @@
+"""The training loop: MSE on normalized targets, per-epoch validation in metres, checkpoints.
+
+Files written beside ``out_path`` (all atomically, every epoch):
+
+* ``out_path`` (e.g. ``model.pt``): the checkpoint with the best mean validation error;
+* ``out_path.with_suffix(".last.pt")`` (``model.last.pt``): the latest epoch, what
+  ``resume=True`` continues from (a killed run loses at most the epoch in progress);
+* ``out_path.with_suffix(".history.json")`` (``model.history.json``): one record per epoch.
+
+The learning rate is a pure function of training progress (:func:`lr_at`): a one-cycle
+schedule (cosine warm-up then cosine decay) for the ``fast`` preset, constant for
+``paper``. Progress is ``step / total_steps``, or with a time budget the larger of that and
+``elapsed / budget``. Deterministic for a seed on CPU without a time budget: the weights
+come from ``torch.manual_seed(seed)`` and epoch ``e`` is shuffled by
+``np.random.default_rng([seed, e])``, so a resumed run sees the same batches.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from mapkit.dataset import open_dataset
+from mapkit.errors import UsageError
+from mapkit.fileio import atomic_write_text
+from mapkit.train.checkpoint import load_checkpoint, model_config_from_dict, save_checkpoint
+from mapkit.train.data import PoseBatches, map_extent_xy
+from mapkit.train.model import ModelConfig, PoseNet
+from mapkit.train.preprocess import InputSpec, TargetNorm
+
+__all__ = ["PRESETS", "TrainConfig", "TrainResult", "history_path", "last_path", "lr_at", "train"]
+
+PRESETS: tuple[str, ...] = ("fast", "paper")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How to train. ``TrainConfig.preset("paper")`` is the paper's recipe exactly."""
+
+    preset: Literal["fast", "paper"] = "fast"
+    epochs: int = 30  # upper bound; a time budget may stop earlier
+    time_budget_min: float | None = None  # stop (and finish the schedule) after this many minutes
+    batch_size: int = 128  # fast: 128; paper: 50
+    optimizer: Literal["adamw", "adam"] = "adamw"  # fast: AdamW; paper: Adam
+    lr: float = 3e-3  # peak learning rate (fast) / constant (paper: 1e-3)
+    weight_decay: float = 1e-4  # AdamW only
+    schedule: Literal["onecycle", "constant"] = "onecycle"
+    warmup_frac: float = 0.3  # one-cycle: share of training spent warming up
+    blocks_per_stage: int = 2  # resnet blocks per stage (paper: 3); fast uses a smaller network
+    heading: Literal["known"] = "known"  # the paper's: ring placed by map angle from the true yaw
+    split: Literal["random", "spatial"] = "random"
+    seed: int = 0
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    threads: int | None = None  # torch CPU threads (None: mapkit.threads.choose_threads)
+
+    @classmethod
+    def preset_config(cls, name: str, **overrides: Any) -> TrainConfig:
+        """The named preset with ``overrides`` applied (``None`` values are ignored)."""
+        over = {k: v for k, v in overrides.items() if v is not None}
+        if name == "fast":
+            return cls(**{"preset": "fast", **over})
+        if name == "paper":
+            base: dict[str, Any] = dict(
+                preset="paper",
+                epochs=500,
+                batch_size=50,
+                optimizer="adam",
+                lr=1e-3,
+                weight_decay=0.0,
+                schedule="constant",
+                blocks_per_stage=3,
+            )
+            return cls(**{**base, **over})
+        raise UsageError(f"unknown preset {name!r}; choose one of: {', '.join(PRESETS)}")
+
+    def validate(self) -> None:
+        if self.epochs < 1:
+            raise UsageError(f"epochs must be >= 1, got {self.epochs}")
+        if self.time_budget_min is not None and not self.time_budget_min > 0:
+            raise UsageError(f"the time budget must be > 0 minutes, got {self.time_budget_min}")
+        if self.batch_size < 2:
+            raise UsageError(f"batch size must be >= 2 (batch norm), got {self.batch_size}")
+        if self.split not in ("random", "spatial"):
+            raise UsageError(f"split must be random or spatial, got {self.split!r}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise UsageError(f"device must be auto, cpu or cuda, got {self.device!r}")
+
+    def model_config(self, ring_beams: int) -> ModelConfig:
+        """The network: the paper's resnet with a 2-channel input and ``blocks_per_stage``."""
+        return ModelConfig(beams=ring_beams, blocks_per_stage=self.blocks_per_stage)
+
+
+@dataclass
+class TrainResult:
+    best_path: Path
+    last_path: Path
+    history_path: Path
+    epochs: int  # epochs finished in total (resumed ones included)
+    best_val_m: float  # best mean validation error, metres
+    final: dict[str, float]  # the last epoch's record
+    seconds: float  # training time of this call
+    samples_per_s: float  # training samples per second in this call
+    stopped: str  # "epochs" or "time budget"
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+
+def last_path(out_path: Path) -> Path:
+    return Path(out_path).with_suffix(".last.pt")
+
+
+def history_path(out_path: Path) -> Path:
+    return Path(out_path).with_suffix(".history.json")
+
+
+def lr_at(progress: float, config: TrainConfig) -> float:
+    """Learning rate at training progress in ``[0, 1]`` (a pure function)."""
+    if config.schedule == "constant":
+        return config.lr
+    p = min(max(progress, 0.0), 1.0)
+    lo, hi, end = config.lr / 25.0, config.lr, config.lr / 1e4
+    w = config.warmup_frac
+    if p < w:
+        return lo + (hi - lo) * (1 - math.cos(math.pi * p / w)) / 2
+    q = (p - w) / max(1e-12, 1 - w)
+    return end + (hi - end) * (1 + math.cos(math.pi * q)) / 2
+
+
+def _device(name: str) -> torch.device:
+    if name == "cuda" and not torch.cuda.is_available():
+        raise UsageError("--device cuda: no CUDA device is available")
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def error_stats_m(err_m: NDArray[np.float64]) -> dict[str, float]:
+    """Mean, median, p90, p99 of Euclidean errors in metres."""
+    return {
+        "val_mean_m": float(err_m.mean()),
+        "val_median_m": float(np.median(err_m)),
+        "val_p90_m": float(np.percentile(err_m, 90)),
+        "val_p99_m": float(np.percentile(err_m, 99)),
+    }
+
+
+@torch.no_grad()
+def evaluate(
+    net: PoseNet, data: PoseBatches, device: torch.device, batch_size: int = 1024
+) -> dict[str, float]:
+    """Validation MSE (normalized) and Euclidean error statistics in metres."""
+    net.eval()
+    errs: list[NDArray[np.float64]] = []
+    sq, n = 0.0, 0
+    for x, y in data.batches(batch_size):
+        with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
+            z = net(x.to(device))
+        z = z.float().cpu()
+        sq += float(((z - y) ** 2).sum())
+        n += y.numel()
+        xy = data.norm.denormalize(z.numpy())
+        gt = data.norm.denormalize(y.numpy())
+        errs.append(np.linalg.norm(xy - gt, axis=1))
+    return {"val_loss": sq / max(n, 1), **error_stats_m(np.concatenate(errs))}
+
+
+def train(
+    dataset_dir: str | Path,
+    out_path: str | Path,
+    config: TrainConfig | None = None,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+) -> TrainResult:
+    """Train a PoseNet on a `mapkit synth` dataset; see the module docstring for the files.
+
+    With ``resume=True`` the run continues from ``out_path.with_suffix(".last.pt")`` with the
+    checkpoint's training config (``epochs``, ``time_budget_min``, ``device`` and ``threads``
+    of ``config`` replace the saved ones when ``config`` is given).
+    """
+    from tqdm import tqdm
+
+    from mapkit.threads import choose_threads
+
+    out_path = Path(out_path)
+    cfg = config or TrainConfig()
+    ckpt: dict[str, Any] | None = None
+    if resume:
+        ckpt = load_checkpoint(last_path(out_path))
+        saved = TrainConfig(**ckpt["train_config"])
+        if config is not None:
+            saved = dataclasses.replace(
+                saved,
+                epochs=cfg.epochs,
+                time_budget_min=cfg.time_budget_min,
+                device=cfg.device,
+                threads=cfg.threads,
+            )
+        cfg = saved
+    cfg.validate()
+    torch.set_num_threads(choose_threads(cfg.threads))
+    device = _device(cfg.device)
+
+    ds = open_dataset(dataset_dir)
+    spec = InputSpec.from_scanner_meta(ds.meta["scanner"])
+    norm = TargetNorm.from_extent(map_extent_xy(ds.meta["map"]))
+    train_data = PoseBatches.from_dataset(ds, "train", split=cfg.split, spec=spec, norm=norm)
+    val_data = PoseBatches.from_dataset(ds, "val", split=cfg.split, spec=spec, norm=norm)
+
+    torch.manual_seed(cfg.seed)
+    model_config = cfg.model_config(spec.ring_beams)
+    if ckpt is not None:
+        model_config = model_config_from_dict(ckpt["model_config"])
+    net = PoseNet(model_config).to(device)
+    opt: torch.optim.Optimizer
+    if cfg.optimizer == "adam":
+        opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    else:
+        opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    history: list[dict[str, Any]] = []
+    start_epoch, best, elapsed_before = 0, math.inf, 0.0
+    if ckpt is not None:
+        net.load_state_dict(ckpt["model_state"])
+        opt.load_state_dict(ckpt["optimizer_state"])
+        history = list(ckpt["history"])
+        start_epoch, best = int(ckpt["epoch"]), float(ckpt["best_val_m"])
+        elapsed_before = float(ckpt.get("extra", {}).get("train_seconds", 0.0))
+
+    drop_last = len(train_data) > cfg.batch_size  # no batch of 1 for batch norm
+    steps_per_epoch = train_data.num_batches(cfg.batch_size, drop_last=drop_last)
+    total_steps = steps_per_epoch * cfg.epochs
+    budget_s = cfg.time_budget_min * 60.0 if cfg.time_budget_min is not None else None
+    cfg_dict = dataclasses.asdict(cfg)
+    t_start = time.perf_counter()
+    samples, stopped = 0, "epochs"
+    last_file, hist_file = last_path(out_path), history_path(out_path)
+
+    def elapsed() -> float:
+        return elapsed_before + time.perf_counter() - t_start
+
+    epoch = start_epoch
+    while epoch < cfg.epochs:
+        rng = np.random.default_rng([cfg.seed, epoch])
+        net.train()
+        loss_sum, nb = 0.0, 0
+        t_epoch = time.perf_counter()
+        step = epoch * steps_per_epoch
+        bar = tqdm(
+            train_data.batches(cfg.batch_size, rng=rng, drop_last=drop_last),
+            total=steps_per_epoch,
+            desc=f"epoch {epoch + 1}/{cfg.epochs}",
+            unit="batch",
+            disable=not progress,
+            leave=False,
+        )
+        for x, y in bar:
+            prog = step / max(total_steps, 1)
+            if budget_s is not None:
+                prog = max(prog, elapsed() / budget_s)
+            for group in opt.param_groups:
+                group["lr"] = lr_at(prog, cfg)
+            x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
+            with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
+                z = net(x)
+            loss = torch.nn.functional.mse_loss(z.float(), y)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()  # type: ignore[no-untyped-call]
+            opt.step()
+            loss_sum += float(loss.detach())
+            nb += 1
+            step += 1
+            samples += int(y.shape[0])
+            if nb % 10 == 0:
+                bar.set_postfix(loss=f"{loss_sum / nb:.2e}")
+            if budget_s is not None and elapsed() >= budget_s:
+                stopped = "time budget"
+                break
+        bar.close()
+        epoch += 1
+        record: dict[str, Any] = {
+            "epoch": epoch,
+            "train_loss": loss_sum / max(nb, 1),
+            "lr": opt.param_groups[0]["lr"],
+            **evaluate(net, val_data, device),
+            "epoch_s": time.perf_counter() - t_epoch,
+            "elapsed_s": elapsed(),
+        }
+        history.append(record)
+        is_best = record["val_mean_m"] < best
+        best = min(best, record["val_mean_m"])
+        common: dict[str, Any] = dict(
+            model=net,
+            optimizer=opt,
+            model_config=model_config,
+            train_config=cfg_dict,
+            input_spec=spec,
+            target_norm=norm,
+            dataset_meta=ds.meta,
+            epoch=epoch,
+            best_val_m=best,
+            history=history,
+            heading=cfg.heading,
+            extra={"train_seconds": elapsed(), "dataset_path": str(ds.path.resolve())},
+        )
+        if is_best:
+            save_checkpoint(out_path, **common)
+        save_checkpoint(last_file, **common)
+        atomic_write_text(
+            hist_file, json.dumps({"train_config": cfg_dict, "epochs": history}, indent=1) + "\n"
+        )
+        if progress:
+            tqdm.write(
+                f"epoch {epoch}/{cfg.epochs}  loss {record['train_loss']:.3e}  "
+                f"val mean {record['val_mean_m'] * 100:.1f} cm  p99 {record['val_p99_m'] * 100:.1f} cm"
+                + ("  (best)" if is_best else "")
+            )
+        if stopped != "epochs":
+            break
+    seconds = time.perf_counter() - t_start
+    if not history:  # resumed a run that had already finished
+        history = list(ckpt["history"]) if ckpt is not None else []
+    return TrainResult(
+        best_path=out_path,
+        last_path=last_file,
+        history_path=hist_file,
+        epochs=epoch,
+        best_val_m=best,
+        final=dict(history[-1]) if history else {},
+        seconds=seconds,
+        samples_per_s=samples / seconds if seconds > 0 else 0.0,
+        stopped=stopped,
+        history=history,
+    )
