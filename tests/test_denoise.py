@@ -17,7 +17,7 @@ from mapkit.errors import UsageError
 from mapkit.geometry import Pose2D
 from mapkit.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap, load_map
 from mapkit.steps import to_trinary
-from tests.conftest import cell_value, fill_world_rect
+from tests.conftest import cell_value, fill_world_rect, three_room_building
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -33,29 +33,8 @@ def _blank(width_px: int = 320, height_px: int = 260, value: int = UNKNOWN, res:
 
 
 def apartment(background: int = UNKNOWN) -> OccupancyMap:
-    """Three rooms in a 10 x 9 m building (walls 0.1 m), 0.05 m/px, origin (-3, 0.5).
-
-    Room A (north-west) and room B (east) share a 0.8 m doorway; A reaches room C (south-west)
-    through a 0.8 m wide, 1.5 m long corridor with thin walls; B has a 0.8 m door in its east
-    wall with a leak fan outside (3 m wide, 2.5 m long); A has a 1.5 m window in its north
-    wall with a 0.3 m wide, 2 m long spike outside.
-    """
-    m = _blank(value=background)
-    g = m.grid.copy()
-    fill_world_rect(m, g, 0, 2, 10, 11, OCCUPIED)
-    fill_world_rect(m, g, 0.1, 5.0, 4.95, 10.9, FREE)  # room A
-    fill_world_rect(m, g, 5.05, 2.1, 9.9, 10.9, FREE)  # room B
-    fill_world_rect(m, g, 0.1, 2.1, 4.95, 3.5, FREE)  # room C
-    fill_world_rect(m, g, 2.0, 3.5, 2.8, 5.0, FREE)  # corridor A-C
-    fill_world_rect(m, g, 0.1, 3.6, 1.9, 4.9, UNKNOWN)  # unmapped space beside the corridor
-    fill_world_rect(m, g, 2.9, 3.6, 4.95, 4.9, UNKNOWN)
-    fill_world_rect(m, g, 4.95, 6.0, 5.05, 6.8, FREE)  # doorway A-B
-    fill_world_rect(m, g, 9.9, 5.0, 10.0, 5.8, FREE)  # exterior door
-    fill_world_rect(m, g, 1.5, 10.9, 3.0, 11.0, FREE)  # window
-    fill_world_rect(m, g, 2.1, 11.0, 2.4, 13.0, FREE)  # spike
-    fan = m.world_to_grid(np.array([[10.0, 5.0], [10.0, 5.8], [12.5, 6.9], [12.5, 3.9]]))
-    cv2.fillPoly(g, [np.round(fan - 0.5).astype(np.int32)], int(FREE))
-    return m.with_grid(g)
+    """The shared three-room building (tests/conftest.py) with ``background`` outside."""
+    return three_room_building(background=background)
 
 
 def _world_mask(m: OccupancyMap, x0: float, y0: float, x1: float, y1: float) -> NDArray[np.bool_]:
