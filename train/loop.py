@@ -7,6 +7,10 @@ Files written beside ``out_path`` (all atomically, every epoch):
   ``resume=True`` continues from (a killed run loses at most the epoch in progress);
 * ``out_path.with_suffix(".history.json")`` (``model.history.json``): one record per epoch.
 
+When training ends, :func:`mapkit.train.plots.write_training_plots` adds ``model.curves.png``
+(loss and validation error per epoch) and ``model.worst.png`` (the best checkpoint's worst
+10 % validation predictions as arrows on the map).
+
 The learning rate is a pure function of training progress (:func:`lr_at`): a one-cycle
 schedule (cosine warm-up then cosine decay) for the ``fast`` preset, constant for
 ``paper``. Progress is ``step / total_steps``, or with a time budget the larger of that and
@@ -327,6 +331,9 @@ def train(
     seconds = time.perf_counter() - t_start
     if not history:  # resumed a run that had already finished
         history = list(ckpt["history"]) if ckpt is not None else []
+    from mapkit.train.plots import write_training_plots
+
+    write_training_plots(out_path, history, val_data, device)  # <out>.curves.png, <out>.worst.png
     return TrainResult(
         best_path=out_path,
         last_path=last_file,
