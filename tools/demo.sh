@@ -33,11 +33,16 @@ echo
 echo "== 4. synthesize a dataset on the bundled apartment (paper scanner: 360 beams, heading known)"
 "$mapkit" synth --map apartment.yaml --n 5000 --seed 0 -o apartment_ds --force
 
+echo
+echo "== 5. train a short CPU run on it (fast preset, 30 s budget) and export it to ONNX"
+"$mapkit" train apartment_ds -o apartment_model.pt --time-budget-min 0.5 --force --quiet
+"$mapkit" export apartment_model.pt -o apartment_model.onnx --force
+
 if [ -f "$root/../shared/data/intel/intel_map.yaml" ]; then
     echo
-    echo "== 5. clean the real Intel Research Lab map from ../shared/data"
+    echo "== 6. clean the real Intel Research Lab map from ../shared/data"
     "$mapkit" clean "$root/../shared/data/intel/intel_map.yaml" -o intel_clean.yaml --force
 fi
 
 echo
-echo "demo done: maps, pictures and the dataset in $root/$out/ (open *_before_after.png and apartment_ds/preview.png)"
+echo "demo done: maps, pictures and the dataset in $root/$out/ (open *_before_after.png, apartment_ds/preview.png, apartment_model.curves.png)"
