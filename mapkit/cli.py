@@ -40,20 +40,28 @@ def _say(msg: str) -> None:
     print(msg, flush=True)
 
 
+def _given_or_recorded(given: Path | None, entries: tuple[str, ...], what: str, usage: str) -> Path:
+    """``given``, else the first of ``entries`` recorded in mapkit.yaml, else a one-line UsageError."""
+    if given is not None:
+        return given
+    from mapkit.workspace import load_workspace
+
+    ws = load_workspace()
+    for entry in entries:
+        recorded: Path | None = getattr(ws, entry)
+        if recorded is not None:
+            return recorded
+    raise UsageError(f"no {what} given and none recorded in mapkit.yaml: {usage}")
+
+
 # ----------------------------------------------------------------- info
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
     from mapkit.info import map_info
     from mapkit.occmap import load_map
-    from mapkit.workspace import load_workspace
 
-    path = args.map
-    if path is None:
-        ws = load_workspace()
-        path = ws.clean_map or ws.map
-        if path is None:
-            raise UsageError("no map given and none recorded in mapkit.yaml: mapkit info MAP.yaml")
+    path = _given_or_recorded(args.map, ("clean_map", "map"), "map", "mapkit info MAP.yaml")
     for line in map_info(load_map(path)).lines():
         _say(line)
     return 0
@@ -78,13 +86,9 @@ def _add_info(sub: argparse._SubParsersAction[_Parser]) -> None:
 
 def _cmd_clean(args: argparse.Namespace) -> int:
     from mapkit.clean import CleanOptions, clean_map_file, load_segments, parse_segment
-    from mapkit.workspace import load_workspace, record
+    from mapkit.workspace import record
 
-    src = args.map
-    if src is None:
-        src = load_workspace().map
-        if src is None:
-            raise UsageError("no map given and none recorded in mapkit.yaml: mapkit clean MAP.yaml")
+    src = _given_or_recorded(args.map, ("map",), "map", "mapkit clean MAP.yaml")
     segments = [parse_segment(s) for s in args.close]
     if args.doors_file is not None:
         segments.extend(load_segments(args.doors_file))
@@ -602,15 +606,9 @@ def _add_synth(sub: argparse._SubParsersAction[_Parser]) -> None:
 def _cmd_train(args: argparse.Namespace) -> int:
     from mapkit.threads import choose_threads
     from mapkit.train.loop import TrainConfig, last_path, train
-    from mapkit.workspace import load_workspace, record
+    from mapkit.workspace import record
 
-    dataset = args.dataset
-    if dataset is None:
-        dataset = load_workspace().dataset
-        if dataset is None:
-            raise UsageError(
-                "no dataset given and none recorded in mapkit.yaml: mapkit train DATASET -o model.pt"
-            )
+    dataset = _given_or_recorded(args.dataset, ("dataset",), "dataset", "mapkit train DATASET -o model.pt")
     out: Path = args.output
     if args.resume and args.force:
         raise UsageError("--resume and --force do not go together (--force starts over)")
@@ -714,15 +712,8 @@ def _add_train(sub: argparse._SubParsersAction[_Parser]) -> None:
 
 def _cmd_export(args: argparse.Namespace) -> int:
     from mapkit.train.export import export_onnx
-    from mapkit.workspace import load_workspace
 
-    model = args.model
-    if model is None:
-        model = load_workspace().model
-        if model is None:
-            raise UsageError(
-                "no model given and none recorded in mapkit.yaml: mapkit export MODEL.pt -o model.onnx"
-            )
+    model = _given_or_recorded(args.model, ("model",), "model", "mapkit export MODEL.pt -o model.onnx")
     _say(f"model   {model}")
     out = export_onnx(model, args.output, force=args.force)
     _say(f"wrote   {out}")
