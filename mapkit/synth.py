@@ -28,7 +28,7 @@ from mapkit.fileio import atomic_directory, sha256_file
 from mapkit.geometry import se2_compose
 from mapkit.occmap import OccupancyMap, image_path_of
 from mapkit.raycast import Raycaster
-from mapkit.sampling import reachable_free_mask, sample_poses, split_random, split_spatial
+from mapkit.sampling import sample_poses, split_random, split_spatial
 from mapkit.scanner import ScannerModel
 
 __all__ = ["CHUNK_SCANS", "SynthOptions", "SynthResult", "synthesize"]
@@ -116,9 +116,8 @@ def synthesize(
     opts = options or SynthOptions()
     heading = opts.resolved_heading(scanner)
     t0 = time.perf_counter()
-    allowed = reachable_free_mask(m, clearance_m=opts.clearance_m)
-    if region is not None:
-        allowed = allowed & region
+    # sample_poses restricts itself to the reachable free space (reachable_free_mask) at the
+    # clearance, intersected with ``region`` when given
     poses = sample_poses(
         m,
         opts.n,
@@ -126,7 +125,7 @@ def synthesize(
         clearance_m=opts.clearance_m,
         heading=heading,
         fixed_yaw_rad=opts.fixed_yaw_rad,
-        region=allowed,
+        region=region,
         method=opts.sampling,
         grid_step_m=opts.grid_step_m,
     )
