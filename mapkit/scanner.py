@@ -349,10 +349,14 @@ def _deg(d: float) -> float:
 
 
 PRESETS: dict[str, ScannerModel] = {
-    # The paper's scans: TurtleBot3's LDS-01 in Gazebo (lidar_localization_dl/generate_dataset.py
-    # stores LaserScan.ranges as is): 360 beams, 1 degree apart, beam 0 straight ahead,
-    # counter-clockwise; range 0.12-3.5 m (LDS-01 specification).
-    "paper": ScannerModel.from_increment("paper", 0.0, TWO_PI / 360, 360, 0.12, 3.5),
+    # The paper's synthetic apartments (utils/python-map-image-generator): 360 rays, 1 degree
+    # apart, each to the first wall, with a ray length chosen to cover the whole apartment
+    # (1000 px rays in 200-300 px rooms). 30 m covers any apartment; beam 0 straight ahead,
+    # counter-clockwise.
+    "paper": ScannerModel.from_increment("paper", 0.0, TWO_PI / 360, 360, 0.0, 30.0),
+    # TurtleBot3's LDS-01, the paper's Gazebo and real robot (ros/.../generate_dataset.py stores
+    # LaserScan.ranges as is): 360 beams, 1 degree, 0.12-3.5 m (LDS-01 specification).
+    "lds-01": ScannerModel.from_increment("lds-01", 0.0, TWO_PI / 360, 360, 0.12, 3.5),
     # Slamtec RPLIDAR A1M8: 0.15-12 m, 1 degree at 5.5 Hz (360 samples per scan). The ROS driver
     # (rplidar_ros) reports counter-clockwise from -pi.
     "rplidar-a1": ScannerModel.from_increment("rplidar-a1", -math.pi, TWO_PI / 360, 360, 0.15, 12.0),

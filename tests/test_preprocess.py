@@ -23,12 +23,12 @@ def intel_spec(**kw: object) -> InputSpec:
     return InputSpec.from_scanner_meta(sc.as_dict(), **kw)  # type: ignore[arg-type]
 
 
-def paper_spec() -> InputSpec:
-    return InputSpec.from_scanner_meta(scanner_preset("paper").as_dict())
+def lds01_spec() -> InputSpec:
+    return InputSpec.from_scanner_meta(scanner_preset("lds-01").as_dict())
 
 
 def test_from_scanner_meta_picks_modes() -> None:
-    p = paper_spec()
+    p = lds01_spec()
     assert (p.ring_mode, p.ring_beams, p.range_max_m, p.range_min_m) == ("native", 360, 3.5, 0.12)
     s = intel_spec()
     assert (s.ring_mode, s.ring_beams, s.beams) == ("ring", 360, 180)
@@ -66,7 +66,7 @@ def test_bad_spec_raises(kw: dict[str, object], match: str) -> None:
 
 
 def test_no_return_mapping_and_validity() -> None:
-    spec = paper_spec()  # range 0.12 .. 3.5 m
+    spec = lds01_spec()  # range 0.12 .. 3.5 m
     r = np.full((1, 360), 1.75, dtype=np.float32)
     bad = {0: np.inf, 1: -np.inf, 2: np.nan, 3: 0.0, 4: 0.05, 5: 3.6, 6: -1.0}
     for i, v in bad.items():
@@ -81,7 +81,7 @@ def test_no_return_mapping_and_validity() -> None:
     assert x[0, 0, 8] == pytest.approx(0.12 / 3.5) and x[0, 1, 8] == 1.0
     assert np.allclose(x[0, 0, 9:], 0.5) and np.all(x[0, 1, 9:] == 1.0)
     # Another fixed value for no returns.
-    spec0 = InputSpec.from_scanner_meta(scanner_preset("paper").as_dict(), no_return_value=0.0)
+    spec0 = InputSpec.from_scanner_meta(scanner_preset("lds-01").as_dict(), no_return_value=0.0)
     assert preprocess_ranges(r, spec0)[0, 0, 0] == 0.0
 
 
@@ -94,7 +94,7 @@ def test_range_max_written_as_miss() -> None:
 
 
 def test_native_keeps_beam_order() -> None:
-    spec = paper_spec()
+    spec = lds01_spec()
     r = np.random.default_rng(0).uniform(0.2, 3.0, (4, 360))
     x = preprocess_ranges(r, spec)
     np.testing.assert_allclose(x[:, 0], r / 3.5, rtol=1e-6)
@@ -141,7 +141,7 @@ def test_mount_yaw_is_added() -> None:
     assert x[0, 0, 180] == pytest.approx(0.2)  # a backwards-facing laser looks at cell 180
 
 
-@pytest.mark.parametrize("make_spec", [intel_spec, paper_spec])
+@pytest.mark.parametrize("make_spec", [intel_spec, lds01_spec])
 def test_yaw_change_of_k_cells_rolls_the_ring(make_spec: object) -> None:
     spec = make_spec()  # type: ignore[operator]
     rng = np.random.default_rng(1)
@@ -173,14 +173,14 @@ def test_fine_scanner_keeps_nearest_return_per_cell() -> None:
 
 
 def test_bad_shapes_raise() -> None:
-    spec = paper_spec()
+    spec = lds01_spec()
     with pytest.raises(ValueError, match=r"shape \(N, 360\)"):
         preprocess_ranges(np.zeros((2, 180)), spec)
     with pytest.raises(ValueError, match="yaw_rad"):
         preprocess_ranges(np.zeros((2, 360)), spec, yaw_rad=np.zeros(3))
 
 
-@pytest.mark.parametrize("make_spec", [intel_spec, paper_spec])
+@pytest.mark.parametrize("make_spec", [intel_spec, lds01_spec])
 @pytest.mark.parametrize("with_yaw", [False, True])
 def test_numpy_torch_parity(make_spec: object, with_yaw: bool) -> None:
     spec = make_spec()  # type: ignore[operator]

@@ -23,7 +23,8 @@ DEG = math.pi / 180
 
 # name: (beams, first beam deg, increment deg, span deg, fov deg, full circle, range min, range max)
 DATASHEET = {
-    "paper": (360, 0.0, 1.0, 359.0, 360.0, True, 0.12, 3.5),
+    "paper": (360, 0.0, 1.0, 359.0, 360.0, True, 0.0, 30.0),
+    "lds-01": (360, 0.0, 1.0, 359.0, 360.0, True, 0.12, 3.5),
     "rplidar-a1": (360, -180.0, 1.0, 359.0, 360.0, True, 0.15, 12.0),
     "rplidar-a2": (800, -180.0, 0.45, 359.55, 360.0, True, 0.2, 12.0),
     "hokuyo-utm-30lx": (1081, -135.0, 0.25, 270.0, 270.25, False, 0.1, 30.0),

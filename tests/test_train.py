@@ -29,7 +29,7 @@ TINY = TrainConfig(epochs=4, batch_size=64, lr=3e-3, blocks_per_stage=1, threads
 
 def _dataset(root: Path, n: int) -> Path:
     m = load_map(save_map(generate_apartment(2, size_m=(8.0, 6.0), seed=0), root / "apt.yaml")[0])
-    return synthesize(m, scanner_preset("paper"), root / "ds", SynthOptions(n=n, seed=0), threads=1).path
+    return synthesize(m, scanner_preset("lds-01"), root / "ds", SynthOptions(n=n, seed=0), threads=1).path
 
 
 @pytest.fixture(scope="module")

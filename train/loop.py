@@ -60,6 +60,9 @@ class TrainConfig:
     schedule: Literal["onecycle", "constant"] = "onecycle"
     warmup_frac: float = 0.3  # one-cycle: share of training spent warming up
     blocks_per_stage: int = 2  # resnet blocks per stage (paper: 3); fast uses a smaller network
+    filters: tuple[int, ...] = (16, 32, 64)  # resnet stage widths (paper: 16, 32, 64)
+    precision: Literal["auto", "fp32", "bf16"] = "auto"  # auto: bf16 autocast on CUDA and on CPUs
+    # with native bf16 (AVX512-BF16 / AMX), else fp32; paper: fp32
     heading: Literal["known"] = "known"  # the paper's: ring placed by map angle from the true yaw
     split: Literal["random", "spatial"] = "random"
     seed: int = 0
@@ -82,6 +85,8 @@ class TrainConfig:
                 weight_decay=0.0,
                 schedule="constant",
                 blocks_per_stage=3,
+                filters=(16, 32, 64),
+                precision="fp32",
             )
             return cls(**{**base, **over})
         raise UsageError(f"unknown preset {name!r}; choose one of: {', '.join(PRESETS)}")
@@ -95,12 +100,14 @@ class TrainConfig:
             raise UsageError(f"batch size must be >= 2 (batch norm), got {self.batch_size}")
         if self.split not in ("random", "spatial"):
             raise UsageError(f"split must be random or spatial, got {self.split!r}")
+        if self.precision not in ("auto", "fp32", "bf16"):
+            raise UsageError(f"precision must be auto, fp32 or bf16, got {self.precision!r}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise UsageError(f"device must be auto, cpu or cuda, got {self.device!r}")
 
     def model_config(self, ring_beams: int) -> ModelConfig:
         """The network: the paper's resnet with a 2-channel input and ``blocks_per_stage``."""
-        return ModelConfig(beams=ring_beams, blocks_per_stage=self.blocks_per_stage)
+        return ModelConfig(beams=ring_beams, blocks_per_stage=self.blocks_per_stage, filters=tuple(self.filters))
 
 
 @dataclass
@@ -146,6 +153,28 @@ def _device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def native_bf16_cpu() -> bool:
+    """Whether this CPU runs bf16 convolutions natively (oneDNN: AVX512-BF16 or AMX)."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def use_bf16(precision: str, device: torch.device) -> bool:
+    """Resolve ``TrainConfig.precision`` for ``device``: autocast to bf16 or stay fp32."""
+    if precision == "bf16":
+        return True
+    if precision == "fp32":
+        return False
+    return device.type == "cuda" or native_bf16_cpu()
+
+
+def autocast(device: torch.device, bf16: bool) -> torch.autocast:
+    """bf16 autocast on ``device`` when ``bf16`` (weights, loss and optimizer stay fp32)."""
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=bf16)
+
+
 def error_stats_m(err_m: NDArray[np.float64]) -> dict[str, float]:
     """Mean, median, p90, p99 of Euclidean errors in metres."""
     return {
@@ -160,13 +189,12 @@ def error_stats_m(err_m: NDArray[np.float64]) -> dict[str, float]:
 def evaluate(
     net: PoseNet, data: PoseBatches, device: torch.device, batch_size: int = 1024
 ) -> dict[str, float]:
-    """Validation MSE (normalized) and Euclidean error statistics in metres."""
+    """Validation MSE (normalized) and Euclidean error statistics in metres, in fp32."""
     net.eval()
     errs: list[NDArray[np.float64]] = []
     sq, n = 0.0, 0
     for x, y in data.batches(batch_size):
-        with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
-            z = net(x.to(device))
+        z = net(x.to(device))
         z = z.float().cpu()
         sq += float(((z - y) ** 2).sum())
         n += y.numel()
@@ -212,6 +240,7 @@ def train(
     cfg.validate()
     torch.set_num_threads(choose_threads(cfg.threads))
     device = _device(cfg.device)
+    bf16 = use_bf16(cfg.precision, device)
 
     ds = open_dataset(dataset_dir)
     spec = InputSpec.from_scanner_meta(ds.meta["scanner"])
@@ -272,7 +301,7 @@ def train(
             for group in opt.param_groups:
                 group["lr"] = lr_at(prog, cfg)
             x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
-            with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
+            with autocast(device, bf16):
                 z = net(x)
             loss = torch.nn.functional.mse_loss(z.float(), y)
             opt.zero_grad(set_to_none=True)

@@ -295,7 +295,10 @@ class PoseNet(nn.Module):
         x = self._body(x)[-1]  # resnet (N, 64, B/8); shallow (N, 64, B/2)
         if self.config.arch == "shallow":
             x = self.pool(x)  # the shallow model pools after its last conv too: (N, 64, B/4)
-        out: torch.Tensor = self.head(x)  # (N, outputs)
+        # The head runs in fp32 even under bf16 autocast: bf16's 8-bit mantissa would round a
+        # normalized coordinate near 1 to 1/256 of the map's half extent (~3 cm here).
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            out: torch.Tensor = self.head(x.float())  # (N, outputs)
         return out
 
     def num_trainable_parameters(self) -> int:
