@@ -10,6 +10,8 @@ Layout (all arrays are ``.npy`` files, loadable with ``np.load(path, mmap_mode="
       meta.json                           scanner model (angles_rad, range_max_m, T_base_laser, ...), map
                                           file and checksum, every option, seed, tool version
       preview.png                         the map with the sampled poses and a few scans as rays
+      region.npy         (H, W) bool      only when sampling was restricted to a region: the allowed
+                                          cells (training's fresh poses sample the same region)
 
 The scan of sample ``i`` was taken from ``T_map_laser = T_map_base[i] * T_base_laser``.
 The directory is built under a temporary name and renamed when complete (see

@@ -32,11 +32,12 @@ def check_writable(path: Path, *, force: bool) -> None:
         raise OutputExistsError(f"{path}: already exists (use --force to overwrite)")
 
 
-def _default_mode() -> int:
-    """The permission bits a plain ``open(path, "w")`` would give (0o666 minus the umask)."""
+def _default_mode(*, directory: bool = False) -> int:
+    """The permission bits a plain ``open(path, "w")`` (0o666) or ``mkdir`` (0o777) would give,
+    minus the umask."""
     mask = os.umask(0)
     os.umask(mask)
-    return 0o666 & ~mask
+    return (0o777 if directory else 0o666) & ~mask
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -80,6 +81,7 @@ def atomic_directory(path: Path, *, force: bool) -> Iterator[Path]:
         raise OutputExistsError(f"{path}: directory {path.parent} does not exist")
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
     try:
+        os.chmod(tmp, _default_mode(directory=True))  # mkdtemp makes it 0o700
         yield tmp
         if path.exists():
             old = path.with_name(f".{path.name}.old")

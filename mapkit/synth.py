@@ -31,7 +31,7 @@ from mapkit.raycast import Raycaster
 from mapkit.sampling import sample_poses, split_random, split_spatial
 from mapkit.scanner import ScannerModel
 
-__all__ = ["CHUNK_SCANS", "SynthOptions", "SynthResult", "synthesize"]
+__all__ = ["CHUNK_SCANS", "SynthOptions", "SynthResult", "grid_sha256", "synthesize"]
 
 #: Scans raycast and written per chunk (about 6 M rays at 360 beams).
 CHUNK_SCANS = 16384
@@ -169,6 +169,8 @@ def synthesize(
         np.save(tmp / "poses.npy", poses)
         np.save(tmp / "split.npy", split)
         np.save(tmp / "split_spatial.npy", split_sp)
+        if region is not None:  # training's fresh poses sample the same region
+            np.save(tmp / "region.npy", np.asarray(region, dtype=bool))
         (tmp / "preview.png").write_bytes(preview)
         seconds = time.perf_counter() - t0
         meta["timing"] = {
@@ -201,7 +203,7 @@ def _meta(
         "size_px": [m.width_px, m.height_px],
         "resolution_m": m.resolution_m,
         "origin": [m.origin.x_m, m.origin.y_m, m.origin.yaw_rad],
-        "grid_sha256": _grid_sha256(m),
+        "grid_sha256": grid_sha256(m),
     }
     if m.source_path is not None:
         map_info["yaml_sha256"] = sha256_file(m.source_path)
@@ -231,7 +233,7 @@ def _meta(
     }
 
 
-def _grid_sha256(m: OccupancyMap) -> str:
+def grid_sha256(m: OccupancyMap) -> str:
     import hashlib
 
     h = hashlib.sha256()

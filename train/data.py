@@ -9,7 +9,7 @@ map angle using the ground-truth yaw of ``poses.npy``; the targets are the base'
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -21,7 +21,18 @@ from mapkit.dataset import Dataset
 from mapkit.errors import DatasetError
 from mapkit.train.preprocess import InputSpec, TargetNorm, preprocess_ranges
 
-__all__ = ["HEADINGS", "PoseBatches", "map_extent_xy", "shuffled_batches"]
+__all__ = [
+    "HEADINGS",
+    "PoseBatches",
+    "RangeTransform",
+    "array_batches",
+    "make_batch",
+    "map_extent_xy",
+    "shuffled_batches",
+]
+
+#: ``(ranges (n, B), base poses (n, 3)) -> ranges (n, B)``: a change applied to stored scans.
+RangeTransform = Callable[[NDArray[np.float32], NDArray[np.float64]], NDArray[np.float32]]
 
 HEADINGS: tuple[str, ...] = ("known",)
 
@@ -78,8 +89,14 @@ class PoseBatches:
     def __len__(self) -> int:
         return int(self.indices.size)
 
-    def load(self, rows: NDArray[np.int64]) -> tuple[torch.Tensor, torch.Tensor]:
-        """Dataset rows -> ``(x (n, 2, R) float32, y (n, 2) float32)``, one preprocessing call."""
+    def load(
+        self, rows: NDArray[np.int64], transform: RangeTransform | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Dataset rows -> ``(x (n, 2, R) float32, y (n, 2) float32)``, one preprocessing call.
+
+        ``transform(ranges (n, B), poses (n, 3)) -> ranges`` changes the stored scans first
+        (training's on-the-fly sensor effects).
+        """
         order = np.argsort(rows, kind="stable")  # memmap reads in increasing row order
         sorted_rows = rows[order]
         ranges = np.asarray(self.dataset.ranges_m[sorted_rows])  # (n, B) float32
@@ -87,15 +104,27 @@ class PoseBatches:
         inv = np.empty_like(order)
         inv[order] = np.arange(order.size)
         ranges, poses = ranges[inv], poses[inv]
-        x = preprocess_ranges(ranges, self.spec, yaw_rad=poses[:, 2])  # (n, 2, R)
-        y = self.norm.normalize(poses[:, :2]).astype(np.float32)  # (n, 2)
-        return torch.from_numpy(x), torch.from_numpy(y)
+        if transform is not None:
+            ranges = transform(ranges, poses)
+        return make_batch(ranges, poses, self.spec, self.norm)
 
     def batches(
         self, batch_size: int, *, rng: np.random.Generator | None = None, drop_last: bool = False
     ) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
         """Batches over the split; shuffled by ``rng`` when given, else in dataset order."""
         yield from shuffled_batches(self, batch_size, rng=rng, drop_last=drop_last)
+
+    def batches_of(
+        self,
+        rows: NDArray[np.int64],
+        batch_size: int,
+        *,
+        drop_last: bool = False,
+        transform: RangeTransform | None = None,
+    ) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+        """Batches over the given dataset ``rows`` in their order (a process's share of an epoch)."""
+        for chunk in _chunks(len(rows), batch_size, drop_last):
+            yield self.load(rows[chunk], transform)
 
     def num_batches(self, batch_size: int, *, drop_last: bool = False) -> int:
         n = len(self)
@@ -106,15 +135,41 @@ class PoseBatches:
         return np.asarray(self.dataset.poses[self.indices, :2], dtype=np.float64)
 
 
+def _chunks(n: int, batch_size: int, drop_last: bool) -> Iterator[slice]:
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    stop = n - (n % batch_size if drop_last else 0)
+    for start in range(0, stop, batch_size):
+        if start < n:
+            yield slice(start, min(start + batch_size, n))
+
+
+def make_batch(
+    ranges_m: NDArray[np.floating[Any]], poses: NDArray[np.float64], spec: InputSpec, norm: TargetNorm
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``ranges (n, B)`` + base poses ``(n, 3)`` -> ``(x (n, 2, R), y (n, 2))`` float32 tensors."""
+    x = preprocess_ranges(ranges_m, spec, yaw_rad=poses[:, 2])  # (n, 2, R)
+    y = norm.normalize(poses[:, :2]).astype(np.float32)  # (n, 2)
+    return torch.from_numpy(x), torch.from_numpy(y)
+
+
+def array_batches(
+    ranges_m: NDArray[np.floating[Any]],
+    poses: NDArray[np.float64],
+    spec: InputSpec,
+    norm: TargetNorm,
+    batch_size: int,
+    *,
+    drop_last: bool = False,
+) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    """Batches over in-memory samples in their order (training's fresh poses)."""
+    for chunk in _chunks(len(poses), batch_size, drop_last):
+        yield make_batch(ranges_m[chunk], poses[chunk], spec, norm)
+
+
 def shuffled_batches(
     data: PoseBatches, batch_size: int, *, rng: np.random.Generator | None = None, drop_last: bool = False
 ) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
     """Yield ``(x, y)`` tensor batches of ``data``; the permutation comes from ``rng`` (seeded)."""
-    if batch_size < 1:
-        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     rows = data.indices if rng is None else data.indices[rng.permutation(len(data))]
-    stop = len(rows) - (len(rows) % batch_size if drop_last else 0)
-    for start in range(0, stop, batch_size):
-        chunk = rows[start : start + batch_size]
-        if chunk.size:
-            yield data.load(chunk)
+    yield from data.batches_of(rows, batch_size, drop_last=drop_last)

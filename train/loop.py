@@ -24,7 +24,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -34,14 +36,25 @@ import torch
 from numpy.typing import NDArray
 
 from mapkit.dataset import open_dataset
+from mapkit.effects import SensorEffects
 from mapkit.errors import UsageError
 from mapkit.fileio import atomic_write_text
+from mapkit.train.augment import Augmenter
 from mapkit.train.checkpoint import load_checkpoint, model_config_from_dict, save_checkpoint
-from mapkit.train.data import PoseBatches, map_extent_xy
+from mapkit.train.data import PoseBatches, RangeTransform, array_batches, map_extent_xy
 from mapkit.train.model import ModelConfig, PoseNet
 from mapkit.train.preprocess import InputSpec, TargetNorm
 
-__all__ = ["PRESETS", "TrainConfig", "TrainResult", "history_path", "last_path", "lr_at", "train"]
+__all__ = [
+    "PRESETS",
+    "TrainConfig",
+    "TrainResult",
+    "history_path",
+    "last_path",
+    "lr_at",
+    "resolve_config",
+    "train",
+]
 
 PRESETS: tuple[str, ...] = ("fast", "paper")
 
@@ -59,6 +72,7 @@ class TrainConfig:
     weight_decay: float = 1e-4  # AdamW only
     schedule: Literal["onecycle", "constant"] = "onecycle"
     warmup_frac: float = 0.3  # one-cycle: share of training spent warming up
+    arch: Literal["resnet", "shallow"] = "resnet"  # the paper's resnet or its shallow 4-conv model
     blocks_per_stage: int = 2  # resnet blocks per stage (paper: 3); fast uses a smaller network
     filters: tuple[int, ...] = (16, 32, 64)  # resnet stage widths (paper: 16, 32, 64)
     precision: Literal["auto", "fp32", "bf16"] = "auto"  # auto: bf16 autocast on CUDA and on CPUs
@@ -68,6 +82,9 @@ class TrainConfig:
     seed: int = 0
     device: Literal["auto", "cpu", "cuda"] = "auto"
     threads: int | None = None  # torch CPU threads (None: mapkit.threads.choose_threads)
+    augment: SensorEffects = field(default_factory=SensorEffects)  # sensor effects applied to every
+    # training batch on the fly (noise, dropouts, unmapped people...; see mapkit.train.augment)
+    fresh_poses: bool = False  # new training poses every epoch, raycast in the dataset's map
 
     @classmethod
     def preset_config(cls, name: str, **overrides: Any) -> TrainConfig:
@@ -106,8 +123,13 @@ class TrainConfig:
             raise UsageError(f"device must be auto, cpu or cuda, got {self.device!r}")
 
     def model_config(self, ring_beams: int) -> ModelConfig:
-        """The network: the paper's resnet with a 2-channel input and ``blocks_per_stage``."""
-        return ModelConfig(beams=ring_beams, blocks_per_stage=self.blocks_per_stage, filters=tuple(self.filters))
+        """The network: ``arch`` with a 2-channel input, ``filters`` and ``blocks_per_stage``."""
+        return ModelConfig(
+            arch=self.arch,
+            beams=ring_beams,
+            blocks_per_stage=self.blocks_per_stage,
+            filters=tuple(self.filters),
+        )
 
 
 @dataclass
@@ -204,6 +226,38 @@ def evaluate(
     return {"val_loss": sq / max(n, 1), **error_stats_m(np.concatenate(errs))}
 
 
+@dataclass(frozen=True)
+class _Dist:
+    """This process's place in a ``torchrun`` job (``world == 1``: a plain single process)."""
+
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+    local_world: int = 1
+    owns_group: bool = False  # this call initialized the process group (and tears it down)
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def _dist_from_env(device_name: str) -> _Dist:
+    """Join the process group torchrun set up (``WORLD_SIZE`` > 1), gloo on CPU, NCCL on CUDA."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return _Dist()
+    import torch.distributed as dist
+
+    rank, local_rank = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
+    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", str(world)))
+    owns = False
+    if not dist.is_initialized():
+        cuda = device_name == "cuda" or (device_name == "auto" and torch.cuda.is_available())
+        dist.init_process_group(backend="nccl" if cuda else "gloo")
+        owns = True
+    return _Dist(rank, world, local_rank, local_world, owns)
+
+
 def train(
     dataset_dir: str | Path,
     out_path: str | Path,
@@ -217,30 +271,109 @@ def train(
     With ``resume=True`` the run continues from ``out_path.with_suffix(".last.pt")`` with the
     checkpoint's training config (``epochs``, ``time_budget_min``, ``device`` and ``threads``
     of ``config`` replace the saved ones when ``config`` is given).
-    """
-    from tqdm import tqdm
 
+    Under ``torchrun`` (``WORLD_SIZE`` > 1) every process trains a DistributedDataParallel
+    replica on its share of each batch (``batch_size`` stays the global batch; each of the
+    ``W`` processes takes ``batch_size / W`` samples), and rank 0 alone validates, writes
+    checkpoints, history and plots. Batch norm statistics are per process (as in plain DDP).
+    """
     from mapkit.threads import choose_threads
 
     out_path = Path(out_path)
-    cfg = config or TrainConfig()
-    ckpt: dict[str, Any] | None = None
-    if resume:
-        ckpt = load_checkpoint(last_path(out_path))
-        saved = TrainConfig(**ckpt["train_config"])
-        if config is not None:
-            saved = dataclasses.replace(
-                saved,
-                epochs=cfg.epochs,
-                time_budget_min=cfg.time_budget_min,
-                device=cfg.device,
-                threads=cfg.threads,
-            )
-        cfg = saved
+    ckpt: dict[str, Any] | None = load_checkpoint(last_path(out_path)) if resume else None
+    cfg = resolve_config(config, ckpt)
     cfg.validate()
-    torch.set_num_threads(choose_threads(cfg.threads))
+    dist_info = _dist_from_env(cfg.device)
+    try:
+        return _train(dataset_dir, out_path, cfg, ckpt, dist_info, progress, choose_threads)
+    finally:
+        if dist_info.owns_group:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+
+
+def resolve_config(config: TrainConfig | None, ckpt: dict[str, Any] | None) -> TrainConfig:
+    """The config a run uses: ``config`` (default: the fast preset) for a new run; for a resumed
+    one the checkpoint's, with ``epochs``, ``time_budget_min``, ``device`` and ``threads`` taken
+    from ``config`` when given."""
+    if ckpt is None:
+        return config or TrainConfig()
+    saved = TrainConfig(**_config_fields(ckpt["train_config"]))
+    if config is None:
+        return saved
+    return dataclasses.replace(
+        saved,
+        epochs=config.epochs,
+        time_budget_min=config.time_budget_min,
+        device=config.device,
+        threads=config.threads,
+    )
+
+
+def _config_fields(d: dict[str, Any]) -> dict[str, Any]:
+    """A saved train_config dict as TrainConfig keyword arguments (lists back to tuples)."""
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    out = {k: v for k, v in d.items() if k in known}
+    if "filters" in out:
+        out["filters"] = tuple(out["filters"])
+    if isinstance(out.get("augment"), dict):
+        out["augment"] = SensorEffects.from_dict(out["augment"])
+    return out
+
+
+def _epoch_batches(
+    data: PoseBatches,
+    aug: Augmenter | None,
+    cfg: TrainConfig,
+    epoch: int,
+    rows: NDArray[np.int64],
+    share: int,
+    drop_last: bool,
+    rank: int,
+    world: int,
+) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    """This process's training batches of one epoch: stored scans (with effects) or fresh ones."""
+    if aug is not None and cfg.fresh_poses:
+        # every process makes the same epoch (same seed) and takes its share
+        ranges, poses = aug.fresh_epoch(len(rows) * world, np.random.default_rng([cfg.seed, epoch, 1]))
+        return array_batches(
+            ranges[rank::world], poses[rank::world], data.spec, data.norm, share, drop_last=drop_last
+        )
+    transform: RangeTransform | None = None
+    if aug is not None:
+        fx_rng = np.random.default_rng([cfg.seed, epoch, 2, rank])
+        a = aug
+
+        def transform(r: NDArray[np.float32], p: NDArray[np.float64]) -> NDArray[np.float32]:
+            return a.apply(r, p, fx_rng)
+
+    return data.batches_of(rows, share, drop_last=drop_last, transform=transform)
+
+
+def _train(
+    dataset_dir: str | Path,
+    out_path: Path,
+    cfg: TrainConfig,
+    ckpt: dict[str, Any] | None,
+    dist_info: _Dist,
+    progress: bool,
+    choose_threads: Any,
+) -> TrainResult:
+    from tqdm import tqdm
+
+    world, rank = dist_info.world, dist_info.rank
+    if cfg.batch_size % world or cfg.batch_size // world < 2:
+        raise UsageError(
+            f"batch size {cfg.batch_size} must split into {world} process shares of >= 2 samples"
+        )
+    torch.set_num_threads(max(1, choose_threads(cfg.threads) // dist_info.local_world))
     device = _device(cfg.device)
+    if device.type == "cuda" and world > 1:
+        device = torch.device("cuda", dist_info.local_rank)
+        torch.cuda.set_device(device)
     bf16 = use_bf16(cfg.precision, device)
+    show = progress and dist_info.main
 
     ds = open_dataset(dataset_dir)
     spec = InputSpec.from_scanner_meta(ds.meta["scanner"])
@@ -252,6 +385,10 @@ def train(
     model_config = cfg.model_config(spec.ring_beams)
     if ckpt is not None:
         model_config = model_config_from_dict(ckpt["model_config"])
+    try:
+        model_config.validate()
+    except ValueError as err:
+        raise UsageError(f"network: {err}") from None
     net = PoseNet(model_config).to(device)
     opt: torch.optim.Optimizer
     if cfg.optimizer == "adam":
@@ -266,9 +403,19 @@ def train(
         history = list(ckpt["history"])
         start_epoch, best = int(ckpt["epoch"]), float(ckpt["best_val_m"])
         elapsed_before = float(ckpt.get("extra", {}).get("train_seconds", 0.0))
+    step_net: torch.nn.Module = net
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel
 
-    drop_last = len(train_data) > cfg.batch_size  # no batch of 1 for batch norm
-    steps_per_epoch = train_data.num_batches(cfg.batch_size, drop_last=drop_last)
+        step_net = DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
+
+    aug: Augmenter | None = None
+    if cfg.fresh_poses or not cfg.augment.is_noop():
+        aug = Augmenter.for_dataset(ds, cfg.augment, fresh=cfg.fresh_poses, split=cfg.split)
+    share = cfg.batch_size // world  # samples per process and step
+    per_rank = len(train_data) // world
+    drop_last = per_rank > share  # no batch of 1 for batch norm
+    steps_per_epoch = per_rank // share if drop_last else -(-per_rank // share)
     total_steps = steps_per_epoch * cfg.epochs
     budget_s = cfg.time_budget_min * 60.0 if cfg.time_budget_min is not None else None
     cfg_dict = dataclasses.asdict(cfg)
@@ -279,30 +426,45 @@ def train(
     def elapsed() -> float:
         return elapsed_before + time.perf_counter() - t_start
 
+    def shared_elapsed() -> float:
+        """Rank 0's clock, so every process follows the same schedule and stops together."""
+        t = elapsed()
+        if world > 1:
+            import torch.distributed as dist
+
+            buf = torch.tensor([t], dtype=torch.float64, device=device if device.type == "cuda" else "cpu")
+            dist.broadcast(buf, src=0)
+            t = float(buf.item())
+        return t
+
     epoch = start_epoch
     while epoch < cfg.epochs:
         rng = np.random.default_rng([cfg.seed, epoch])
+        perm = train_data.indices[rng.permutation(len(train_data))][: per_rank * world]
+        rows = perm[rank::world]  # this process's share of the epoch
+        batches = _epoch_batches(train_data, aug, cfg, epoch, rows, share, drop_last, rank, world)
         net.train()
         loss_sum, nb = 0.0, 0
         t_epoch = time.perf_counter()
         step = epoch * steps_per_epoch
         bar = tqdm(
-            train_data.batches(cfg.batch_size, rng=rng, drop_last=drop_last),
+            batches,
             total=steps_per_epoch,
             desc=f"epoch {epoch + 1}/{cfg.epochs}",
             unit="batch",
-            disable=not progress,
+            disable=not show,
             leave=False,
         )
         for x, y in bar:
             prog = step / max(total_steps, 1)
+            now = shared_elapsed() if budget_s is not None else 0.0
             if budget_s is not None:
-                prog = max(prog, elapsed() / budget_s)
+                prog = max(prog, now / budget_s)
             for group in opt.param_groups:
                 group["lr"] = lr_at(prog, cfg)
             x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
             with autocast(device, bf16):
-                z = net(x)
+                z = step_net(x)
             loss = torch.nn.functional.mse_loss(z.float(), y)
             opt.zero_grad(set_to_none=True)
             loss.backward()  # type: ignore[no-untyped-call]
@@ -310,59 +472,69 @@ def train(
             loss_sum += float(loss.detach())
             nb += 1
             step += 1
-            samples += int(y.shape[0])
+            samples += int(y.shape[0]) * world
             if nb % 10 == 0:
                 bar.set_postfix(loss=f"{loss_sum / nb:.2e}")
-            if budget_s is not None and elapsed() >= budget_s:
+            if budget_s is not None and now >= budget_s:
                 stopped = "time budget"
                 break
         bar.close()
         epoch += 1
-        record: dict[str, Any] = {
-            "epoch": epoch,
-            "train_loss": loss_sum / max(nb, 1),
-            "lr": opt.param_groups[0]["lr"],
-            **evaluate(net, val_data, device),
-            "epoch_s": time.perf_counter() - t_epoch,
-            "elapsed_s": elapsed(),
-        }
-        history.append(record)
-        is_best = record["val_mean_m"] < best
-        best = min(best, record["val_mean_m"])
-        common: dict[str, Any] = dict(
-            model=net,
-            optimizer=opt,
-            model_config=model_config,
-            train_config=cfg_dict,
-            input_spec=spec,
-            target_norm=norm,
-            dataset_meta=ds.meta,
-            epoch=epoch,
-            best_val_m=best,
-            history=history,
-            heading=cfg.heading,
-            extra={"train_seconds": elapsed(), "dataset_path": str(ds.path.resolve())},
-        )
-        if is_best:
-            save_checkpoint(out_path, **common)
-        save_checkpoint(last_file, **common)
-        atomic_write_text(
-            hist_file, json.dumps({"train_config": cfg_dict, "epochs": history}, indent=1) + "\n"
-        )
-        if progress:
-            tqdm.write(
-                f"epoch {epoch}/{cfg.epochs}  loss {record['train_loss']:.3e}  "
-                f"val mean {record['val_mean_m'] * 100:.1f} cm  p99 {record['val_p99_m'] * 100:.1f} cm"
-                + ("  (best)" if is_best else "")
+        if dist_info.main:
+            record: dict[str, Any] = {
+                "epoch": epoch,
+                "train_loss": loss_sum / max(nb, 1),
+                "lr": opt.param_groups[0]["lr"],
+                **evaluate(net, val_data, device),
+                "epoch_s": time.perf_counter() - t_epoch,
+                "elapsed_s": elapsed(),
+            }
+            history.append(record)
+            is_best = record["val_mean_m"] < best
+            best = min(best, record["val_mean_m"])
+            common: dict[str, Any] = dict(
+                model=net,
+                optimizer=opt,
+                model_config=model_config,
+                train_config=cfg_dict,
+                input_spec=spec,
+                target_norm=norm,
+                dataset_meta=ds.meta,
+                epoch=epoch,
+                best_val_m=best,
+                history=history,
+                heading=cfg.heading,
+                extra={
+                    "train_seconds": elapsed(),
+                    "dataset_path": str(ds.path.resolve()),
+                    "processes": world,
+                },
             )
+            if is_best:
+                save_checkpoint(out_path, **common)
+            save_checkpoint(last_file, **common)
+            atomic_write_text(
+                hist_file, json.dumps({"train_config": cfg_dict, "epochs": history}, indent=1) + "\n"
+            )
+            if show:
+                tqdm.write(
+                    f"epoch {epoch}/{cfg.epochs}  loss {record['train_loss']:.3e}  "
+                    f"val mean {record['val_mean_m'] * 100:.1f} cm  p99 {record['val_p99_m'] * 100:.1f} cm"
+                    + ("  (best)" if is_best else "")
+                )
+        if world > 1:
+            import torch.distributed as dist
+
+            dist.barrier()
         if stopped != "epochs":
             break
     seconds = time.perf_counter() - t_start
     if not history:  # resumed a run that had already finished
         history = list(ckpt["history"]) if ckpt is not None else []
-    from mapkit.train.plots import write_training_plots
+    if dist_info.main:
+        from mapkit.train.plots import write_training_plots
 
-    write_training_plots(out_path, history, val_data, device)  # <out>.curves.png, <out>.worst.png
+        write_training_plots(out_path, history, val_data, device)  # <out>.curves.png, <out>.worst.png
     return TrainResult(
         best_path=out_path,
         last_path=last_file,
