@@ -199,6 +199,26 @@ def test_numpy_torch_parity(make_spec: object, with_yaw: bool) -> None:
     np.testing.assert_allclose(b.numpy(), a, atol=1e-6, rtol=0)
 
 
+@pytest.mark.parametrize("make_spec", [intel_spec, lds01_spec])
+def test_one_channel_is_channel_zero_of_two(make_spec: object) -> None:
+    import dataclasses
+
+    spec2 = make_spec()  # type: ignore[operator]
+    spec1 = dataclasses.replace(spec2, channels=1)
+    rng = np.random.default_rng(4)
+    r = rng.uniform(0.0, 4.0, (8, spec2.beams)).astype(np.float32)
+    r[rng.random(r.shape) < 0.1] = np.inf
+    yaw = rng.uniform(-math.pi, math.pi, 8).astype(np.float32)
+    two = preprocess_ranges(r, spec2, yaw_rad=yaw)
+    one = preprocess_ranges(r, spec1, yaw_rad=yaw)
+    assert one.shape == (8, 1, spec2.ring_beams)
+    np.testing.assert_array_equal(one[:, 0], two[:, 0])
+    t = preprocess_ranges_torch(torch.from_numpy(r), spec1, torch.from_numpy(yaw))
+    np.testing.assert_allclose(t.numpy(), one, atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="channels"):
+        dataclasses.replace(spec2, channels=3)
+
+
 def test_target_norm_round_trip() -> None:
     tn = TargetNorm.from_extent((-2.0, 1.0, 10.0, 17.0))  # 12 x 16 m
     assert tn.center_xy == (4.0, 9.0) and tn.scale_m == 8.0

@@ -141,3 +141,18 @@ def test_cli_train(
     assert "already exists" in capsys.readouterr().err
     assert main(["train", *common, "--epochs", "2", "--resume"]) == 0
     assert load_checkpoint(tmp_path / "m.last.pt")["epoch"] == 2
+
+
+def test_paper_preset_trains_the_papers_exact_network(small_dataset: Path, tmp_path: Path) -> None:
+    cfg = TrainConfig.preset_config("paper", epochs=1, threads=1, device="cpu")
+    assert (cfg.batch_size, cfg.optimizer, cfg.lr, cfg.schedule, cfg.in_channels) == (
+        50,
+        "adam",
+        1e-3,
+        "constant",
+        1,
+    )
+    res = train(small_dataset, tmp_path / "paper.pt", cfg, progress=False)
+    net, spec, _, _ = load_model(res.best_path)
+    assert spec.channels == 1 and net.config.in_channels == 1
+    assert net.num_trainable_parameters() == 651_538  # Keras 652,946 incl. batch-norm moving statistics

@@ -73,6 +73,7 @@ class TrainConfig:
     schedule: Literal["onecycle", "constant"] = "onecycle"
     warmup_frac: float = 0.3  # one-cycle: share of training spent warming up
     arch: Literal["resnet", "shallow"] = "resnet"  # the paper's resnet or its shallow 4-conv model
+    in_channels: int = 2  # 2: normalized range + validity; 1: ranges only (the paper's input)
     blocks_per_stage: int = 2  # resnet blocks per stage (paper: 3); fast uses a smaller network
     filters: tuple[int, ...] = (16, 32, 64)  # resnet stage widths (paper: 16, 32, 64)
     precision: Literal["auto", "fp32", "bf16"] = "auto"  # auto: bf16 autocast on CUDA and on CPUs
@@ -104,6 +105,7 @@ class TrainConfig:
                 blocks_per_stage=3,
                 filters=(16, 32, 64),
                 precision="fp32",
+                in_channels=1,
             )
             return cls(**{**base, **over})
         raise UsageError(f"unknown preset {name!r}; choose one of: {', '.join(PRESETS)}")
@@ -117,16 +119,21 @@ class TrainConfig:
             raise UsageError(f"batch size must be >= 2 (batch norm), got {self.batch_size}")
         if self.split not in ("random", "spatial"):
             raise UsageError(f"split must be random or spatial, got {self.split!r}")
+        if self.in_channels not in (1, 2):
+            raise UsageError(
+                f"in_channels must be 1 (ranges) or 2 (ranges + validity), got {self.in_channels}"
+            )
         if self.precision not in ("auto", "fp32", "bf16"):
             raise UsageError(f"precision must be auto, fp32 or bf16, got {self.precision!r}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise UsageError(f"device must be auto, cpu or cuda, got {self.device!r}")
 
     def model_config(self, ring_beams: int) -> ModelConfig:
-        """The network: ``arch`` with a 2-channel input, ``filters`` and ``blocks_per_stage``."""
+        """The network: ``arch`` with ``in_channels``, ``filters`` and ``blocks_per_stage``."""
         return ModelConfig(
             arch=self.arch,
             beams=ring_beams,
+            in_channels=self.in_channels,
             blocks_per_stage=self.blocks_per_stage,
             filters=tuple(self.filters),
         )
@@ -376,7 +383,7 @@ def _train(
     show = progress and dist_info.main
 
     ds = open_dataset(dataset_dir)
-    spec = InputSpec.from_scanner_meta(ds.meta["scanner"])
+    spec = InputSpec.from_scanner_meta(ds.meta["scanner"], channels=cfg.in_channels)
     norm = TargetNorm.from_extent(map_extent_xy(ds.meta["map"]))
     train_data = PoseBatches.from_dataset(ds, "train", split=cfg.split, spec=spec, norm=norm)
     val_data = PoseBatches.from_dataset(ds, "val", split=cfg.split, spec=spec, norm=norm)

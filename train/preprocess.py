@@ -6,7 +6,8 @@ Raw scans ``(N, B)`` in metres become the network input ``(N, 2, R)`` float32 on
 * channel 0: range / ``range_max_m`` for a real return (in ``(0, 1]``);
   ``no_return_value`` for a beam with no return; ``unseen_value`` for a ring cell no beam
   points at;
-* channel 1: validity, 1.0 where the cell holds a real return, else 0.0.
+* channel 1: validity, 1.0 where the cell holds a real return, else 0.0 (left out with
+  ``InputSpec.channels == 1``, the paper's input of ranges only).
 
 So the pair (channel 0, channel 1) tells the three cases apart: ``(r, 1)`` a return at
 ``r * range_max``; ``(no_return_value, 0)`` the beam saw nothing within range;
@@ -97,6 +98,8 @@ class InputSpec:
     """Channel-0 value of a ring cell that no beam covers."""
     max_is_no_return: bool = False
     """True when the driver writes a miss as ``range_max`` (readings >= range_max are misses)."""
+    channels: int = 2
+    """2: normalized range + validity (mapkit's default); 1: the normalized range only (the paper's)."""
 
     def __post_init__(self) -> None:
         angles = tuple(float(a) for a in np.asarray(self.angles_rad, dtype=np.float64).reshape(-1))
@@ -109,6 +112,8 @@ class InputSpec:
             raise ValueError(f"range_min_m must be in [0, range_max_m), got {self.range_min_m}")
         if isinstance(self.ring_beams, bool) or not isinstance(self.ring_beams, int) or self.ring_beams < 1:
             raise ValueError(f"ring_beams must be a positive integer, got {self.ring_beams!r}")
+        if self.channels not in (1, 2):
+            raise ValueError(f"channels must be 1 or 2, got {self.channels!r}")
         if self.ring_mode not in RING_MODES:
             raise ValueError(f"ring_mode must be one of {', '.join(RING_MODES)}, got {self.ring_mode!r}")
         for name in ("mount_yaw_rad", "no_return_value", "unseen_value"):
@@ -129,6 +134,7 @@ class InputSpec:
         ring_mode: RingMode | None = None,
         no_return_value: float = 1.0,
         unseen_value: float = 0.0,
+        channels: int = 2,
     ) -> InputSpec:
         """Build the spec from a dataset's ``meta["scanner"]`` (``ScannerModel.as_dict()``).
 
@@ -164,6 +170,7 @@ class InputSpec:
             no_return_value=no_return_value,
             unseen_value=unseen_value,
             max_is_no_return=meta_scanner.get("no_return", "inf") == "range_max",
+            channels=channels,
         )
 
     @property
@@ -233,7 +240,13 @@ def preprocess_ranges(
     key = np.where(valid, np.minimum(np.where(valid, r, 0.0) / spec.range_max_m, 1.0), _KEY_NO_RETURN)
     ring = np.full((n, spec.ring_beams), _KEY_UNSEEN, dtype=np.float64)
     rows = np.broadcast_to(np.arange(n)[:, None], cells.shape)
-    np.minimum.at(ring, (rows, cells), key)
+    # Per cell the smallest key wins (a return beats a miss beats unseen). Plain assignment
+    # leaves one of the colliding keys in each cell; only the keys smaller than what was left
+    # need the (slow) unbuffered minimum. Without collisions that set is empty.
+    ring[rows, cells] = key
+    lost = key < ring[rows, cells]
+    if lost.any():
+        np.minimum.at(ring, (rows[lost], cells[lost]), key[lost])
     return _channels_np(ring, spec)
 
 
@@ -276,6 +289,8 @@ def preprocess_ranges_torch(
             torch.full_like(ring, spec.unseen_value),
         ),
     )
+    if spec.channels == 1:
+        return value.unsqueeze(1).to(torch.float32)
     return torch.stack([value, is_return.to(torch.float64)], dim=1).to(torch.float32)
 
 
@@ -346,6 +361,8 @@ def _cells_np(angles_rad: NDArray[np.float64], ring_beams: int) -> NDArray[np.in
 def _channels_np(ring: NDArray[np.float64], spec: InputSpec) -> NDArray[np.float32]:
     is_return = ring <= 1.0
     value = np.where(is_return, ring, np.where(ring < _KEY_SPLIT, spec.no_return_value, spec.unseen_value))
+    if spec.channels == 1:
+        return value[:, None, :].astype(np.float32)
     return np.stack([value, is_return.astype(np.float64)], axis=1).astype(np.float32)
 
 
