@@ -1,24 +1,134 @@
-"""`evaluate` command line (placeholder until the evaluation issue lands)."""
+"""`evaluate BAG`: localize a recording's scans with a trained model and report against ground truth."""
 
 from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from mapkit.cli import _fmt, _given_or_recorded, _Parser, _say, run
+from mapkit.errors import UsageError
+
+EXAMPLES = """examples:
+  evaluate run.mcap                                        # model and map from mapkit.yaml, report/ here
+  evaluate intel.mcap --model intel.pt --map intel_clean.yaml -o report/intel
+  evaluate robot_bag/ --scan-topic /scan_front --gt-topic /amcl_pose --max-dt 0.1 -o report/amcl
+  evaluate run.bag --gt-topic /tf --gt-frame map -o report/tf --force
+"""
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+def _cmd(args: argparse.Namespace) -> int:
+    from mapkit.evaluate.report import format_summary
+    from mapkit.evaluate.run import EvaluateOptions, evaluate_recording
+
+    model = _given_or_recorded(args.model, ("model",), "model", "evaluate BAG --model model.pt")
+    map_path = args.map
+    if map_path is None:
+        try:
+            map_path = _given_or_recorded(None, ("clean_map", "map"), "map", "")
+        except UsageError:
+            map_path = None  # the model's own map
+    if args.batch_size < 1:
+        raise UsageError(f"--batch-size must be >= 1, got {args.batch_size}")
+    opts = EvaluateOptions(
+        scan_topic=args.scan_topic,
+        gt_topic=args.gt_topic,
+        gt_frame=args.gt_frame,
+        base_frame=args.base_frame,
+        max_dt_s=args.max_dt,
+        heading=args.heading,
+        device=args.device,
+        batch_size=args.batch_size,
+        threads=args.threads,
+        check_map=not args.ignore_map_mismatch,
+    )
+
+    def warn(msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    _say(f"bag     {args.bag}\nmodel   {model}")
+    rep = evaluate_recording(
+        args.bag,
+        model,
+        args.output,
+        map_path=map_path,
+        options=opts,
+        force=args.force,
+        progress=not args.quiet,
+        warn=warn,
+    )
+    _say(format_summary(rep.summary, report_dir=rep.out_dir))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(
         prog="evaluate",
-        description="Localize the scans of a recorded bag with a trained model and report the errors "
-        "against ground truth. Not available yet in this version of mapkit.",
+        description="Localize every scan of a recorded bag (ROS 1 .bag, ROS 2 bag directory with SQLite "
+        "or MCAP, or a bare .mcap file) with a model from `mapkit train`, compare with the ground truth "
+        "in the bag, and write a report directory: summary.json, errors.csv, trajectory_est.tum and "
+        "trajectory_gt.tum (for evo), pictures and index.html. Ground truth: a PoseStamped, "
+        "PoseWithCovarianceStamped or Odometry topic, or the /tf chain from --gt-frame to the laser; "
+        "found automatically unless --gt-topic is given. Poses recorded in the source map's frame are "
+        "carried into a cleaned map's frame with the transform `mapkit clean` stored.",
+        epilog=EXAMPLES,
+        formatter_class=_fmt(),
     )
-    parser.add_argument("bag", nargs="?", help="recording (.bag, .mcap or ROS 2 bag directory)")
-    parser.parse_args(argv)
-    print(
-        "evaluate: not available yet in this version of mapkit (evaluation is not implemented)",
-        file=sys.stderr,
+    p.add_argument("bag", type=Path, help="the recording (.bag, .mcap, ROS 2 bag directory)")
+    p.add_argument(
+        "--model", type=Path, help="checkpoint from mapkit train (default: the one in mapkit.yaml)"
     )
-    return 2
+    p.add_argument(
+        "--map",
+        type=Path,
+        help="the map YAML the model was trained on (default: mapkit.yaml's, else the model's own)",
+    )
+    p.add_argument(
+        "-o", "--output", type=Path, default=Path("report"), help="report directory (default %(default)s)"
+    )
+    p.add_argument("--force", action="store_true", help="replace an existing report directory")
+    g = p.add_argument_group("recording")
+    g.add_argument("--scan-topic", help="LaserScan topic (default: the only one)")
+    g.add_argument("--gt-topic", help="ground truth topic, or /tf (default: found automatically)")
+    g.add_argument("--gt-frame", default="map", help="frame of the ground truth (default %(default)s)")
+    g.add_argument(
+        "--base-frame", default="base_link", help="robot base frame in /tf_static (default %(default)s)"
+    )
+    g.add_argument(
+        "--max-dt",
+        type=float,
+        default=0.05,
+        metavar="S",
+        help="largest time to a ground truth sample, seconds (default %(default)s)",
+    )
+    g2 = p.add_argument_group("localizing")
+    g2.add_argument(
+        "--heading",
+        choices=["auto", "gt", "model"],
+        default="auto",
+        help="gt: rotate each scan with the ground-truth yaw (the paper's known heading); model: the model "
+        "estimates it; auto: what the model needs (default)",
+    )
+    g2.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="default %(default)s")
+    g2.add_argument(
+        "--batch-size", type=int, default=256, help="scans per inference call (default %(default)s)"
+    )
+    g2.add_argument(
+        "--threads", type=int, help="torch CPU threads for batched inference (default: the idle cores)"
+    )
+    g2.add_argument(
+        "--ignore-map-mismatch",
+        action="store_true",
+        help="evaluate even when the model was trained on another map (a warning instead of an error)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run(argv, build_parser(), "evaluate")
 
 
 if __name__ == "__main__":

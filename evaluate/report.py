@@ -1051,7 +1051,6 @@ def index_html(
 # =========================================================================== the report
 
 
-
 def _check_not_an_input(out_dir: Path, sources: ReportSources) -> None:
     out = out_dir.expanduser().resolve()
     for label, p in (("model", sources.model_path), ("map", sources.map_path), ("bag", sources.bag_path)):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -600,7 +601,222 @@ def _add_synth(sub: argparse._SubParsersAction[_Parser]) -> None:
     p.set_defaults(func=_cmd_synth)
 
 
+# ------------------------------------------------------------- simulate
+
+
+def _parse_xy(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.replace(" ", "").split(","))
+    except ValueError:
+        raise UsageError(f"--start expects X,Y in metres (map frame), e.g. 2.5,3.0, got {text!r}") from None
+    return x, y
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from mapkit.effects import SensorEffects
+    from mapkit.fileio import check_writable
+    from mapkit.generate import bundled_map_path
+    from mapkit.occmap import load_map
+    from mapkit.simulate import SimulateOptions, simulate
+    from mapkit.workspace import load_workspace
+
+    out: Path = args.output
+    if out.suffix != ".mcap":
+        raise UsageError(f"{out}: the recording is a bare MCAP file; name it *.mcap")
+    check_writable(out, force=args.force)
+    map_path = args.map
+    if map_path is None:
+        ws = load_workspace()
+        map_path = ws.clean_map or bundled_map_path("apartment")
+    scanner = _scanner_from_args(args)
+    effects = SensorEffects(
+        noise_sigma_m=args.noise_sigma,
+        noise_sigma_rel=args.noise_rel,
+        dropout_prob=args.dropout,
+        spurious_prob=args.spurious,
+        quantization_m=args.quantization,
+        obstacle_fraction=args.obstacles,
+    )
+    options = SimulateOptions(
+        duration_s=args.duration,
+        n_scans=args.scans,
+        rate_hz=args.rate,
+        speed_m_s=args.speed,
+        clearance_m=args.clearance,
+        unknown=args.unknown,
+        start_xy=_parse_xy(args.start) if args.start is not None else None,
+        people=args.people,
+        boxes=args.boxes,
+        effects=effects,
+        seed=args.seed,
+    )
+    m = load_map(map_path)
+    _say(f"map     {map_path}")
+    _say(
+        f"scanner {scanner.name}: {scanner.beam_count} beams over {math.degrees(scanner.fov_rad):.1f} deg, "
+        f"{scanner.range_min_m:g}-{scanner.range_max_m:g} m"
+    )
+    _say(
+        f"drive   {options.n} scans at {options.rate_hz:g} Hz ({options.n / options.rate_hz:.1f} s), "
+        f"{options.speed_m_s:g} m/s, clearance {options.clearance_m:g} m, seed {options.seed} -> {out}"
+    )
+    bars: dict[str, tqdm[NoReturn]] = {}
+
+    def progress(stage: str, done: int, total: int) -> None:
+        bar = bars.get(stage)
+        if bar is None:
+            for other in bars.values():
+                other.close()
+            bar = bars[stage] = tqdm(total=total, unit="scan", desc=stage, disable=args.quiet, leave=False)
+        bar.update(done - bar.n)
+
+    try:
+        res = simulate(m, scanner, out, options, force=args.force, threads=args.threads, progress=progress)
+    finally:
+        for bar in bars.values():
+            bar.close()
+    _say(
+        f"drove   {res.length_m:.1f} m in {res.duration_s:.1f} s"
+        + (
+            f", {res.obstacles_placed} unmapped obstacles standing"
+            + (f" ({res.obstacles_unplaced} found no room)" if res.obstacles_unplaced else "")
+            if options.people or options.boxes
+            else ""
+        )
+    )
+    _say(
+        f"wrote   {res.path} (/scan {res.n} x {res.beams}, /ground_truth, /tf, /tf_static) in {res.seconds:.1f} s"
+    )
+    return 0
+
+
+def _add_simulate(sub: argparse._SubParsersAction[_Parser]) -> None:
+    p = sub.add_parser(
+        "simulate",
+        help="drive a simulated robot through a map and record a bag (.mcap)",
+        description="Drive a smooth random route through the free space of a map (never closer than "
+        "--clearance to a wall), raycast a LaserScan at a fixed rate for your LiDAR, and record the run as "
+        "one bare MCAP file (ROS 2): /scan (sensor_msgs/LaserScan), /ground_truth (geometry_msgs/PoseStamped, "
+        "the base pose in the map frame), /tf (map -> base_link) and /tf_static (base_link -> laser, the "
+        "scanner's mount). The same map, options and seed give the same recording. See docs/simulate.md.",
+        epilog="examples:\n"
+        "  mapkit simulate -o run.mcap                       # the map in mapkit.yaml (else the bundled apartment), 60 s\n"
+        "  mapkit simulate --map clean.yaml --scanner-from real.mcap --duration 300 -o run.mcap\n"
+        "  mapkit simulate --map clean.yaml --scanner hokuyo-utm-30lx --noise-sigma 0.01 --people 5 --boxes 3 -o busy.mcap\n"
+        "  mapkit simulate --scans 200 --rate 5 --speed 0.3 --clearance 0.4 --seed 7 -o short.mcap --force",
+        formatter_class=_fmt(),
+    )
+    p.add_argument(
+        "--map",
+        type=Path,
+        help="map YAML (default: the cleaned map in mapkit.yaml, else the bundled apartment)",
+    )
+    p.add_argument(
+        "-o", "--output", type=Path, default=Path("run.mcap"), help="output .mcap file (default %(default)s)"
+    )
+    p.add_argument("--force", action="store_true", help="overwrite an existing output")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
+    p.add_argument("--threads", type=int, help="raycasting threads (default: the idle cores)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    g = p.add_argument_group("scanner")
+    src = g.add_mutually_exclusive_group()
+    src.add_argument(
+        "--scanner",
+        default="paper",
+        metavar="PRESET",
+        help="a preset: paper, lds-01, rplidar-a1, rplidar-a2, hokuyo-utm-30lx, sick-lms200, sick-lms291 "
+        "(default %(default)s)",
+    )
+    src.add_argument(
+        "--scanner-from",
+        type=Path,
+        metavar="BAG",
+        help="the model (and mount) of the first sensor_msgs/LaserScan in a recorded bag (.bag, .mcap, ROS 2 dir)",
+    )
+    g.add_argument("--scan-topic", help="LaserScan topic for --scanner-from (default: the only one)")
+    g.add_argument("--beams", type=int, help="override the beam count")
+    g.add_argument(
+        "--fov-deg", type=float, help="override the field of view (degrees, centred on the heading)"
+    )
+    g.add_argument("--range-min", type=float, metavar="M", help="override the minimum range")
+    g.add_argument("--range-max", type=float, metavar="M", help="override the maximum range")
+    g = p.add_argument_group("the drive")
+    when = g.add_mutually_exclusive_group()
+    when.add_argument(
+        "--duration",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="length of the recording (default %(default)s s)",
+    )
+    when.add_argument("--scans", type=int, metavar="N", help="number of scans (instead of --duration)")
+    g.add_argument(
+        "--rate", type=float, default=10.0, metavar="HZ", help="scan rate (default %(default)s Hz)"
+    )
+    g.add_argument(
+        "--speed", type=float, default=0.5, metavar="M_S", help="driving speed (default %(default)s m/s)"
+    )
+    g.add_argument(
+        "--clearance",
+        type=float,
+        default=0.3,
+        metavar="M",
+        help="the robot never comes closer to a wall or unknown cell (default %(default)s m)",
+    )
+    g.add_argument(
+        "--start",
+        metavar="X,Y",
+        help="start here (map frame, metres; default: a random spot of the largest free region)",
+    )
+    g.add_argument(
+        "--unknown", choices=["occupied", "free"], default="occupied", help="how rays treat unknown cells"
+    )
+    g = p.add_argument_group("sensor effects and unmapped obstacles (all off by default)")
+    g.add_argument("--noise-sigma", type=float, default=0.0, metavar="M", help="Gaussian range noise sigma")
+    g.add_argument(
+        "--noise-rel", type=float, default=0.0, metavar="F", help="range noise sigma proportional to range"
+    )
+    g.add_argument(
+        "--dropout", type=float, default=0.0, metavar="P", help="probability that a beam returns nothing"
+    )
+    g.add_argument(
+        "--spurious", type=float, default=0.0, metavar="P", help="probability of a spurious short return"
+    )
+    g.add_argument(
+        "--quantization", type=float, default=0.0, metavar="M", help="round ranges to multiples of this"
+    )
+    g.add_argument(
+        "--people", type=int, default=0, metavar="N", help="people standing near the route for the whole run"
+    )
+    g.add_argument(
+        "--boxes", type=int, default=0, metavar="N", help="boxes standing near the route for the whole run"
+    )
+    g.add_argument(
+        "--obstacles",
+        type=float,
+        default=0.0,
+        metavar="F",
+        help="fraction of scans with random unmapped people and boxes near the robot (as in synth)",
+    )
+    p.set_defaults(func=_cmd_simulate)
+
+
 # ---------------------------------------------------------------- train
+
+
+def _int_tuple(option: str, text: str | None) -> tuple[int, ...] | None:
+    """``"16,32,64"`` -> ``(16, 32, 64)``; a clear error for anything else."""
+    if text is None:
+        return None
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"{option} must be whole numbers separated by commas, got {text!r}") from None
+    if not values or min(values) < 1:
+        raise UsageError(f"{option} must be positive whole numbers, got {text!r}")
+    return values
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -627,43 +843,40 @@ def _cmd_train(args: argparse.Namespace) -> int:
         seed=args.seed,
         device=args.device,
         threads=choose_threads(args.threads),
+        batch_size=args.batch_size,
+        lr=args.lr,
+        precision=args.precision,
+        arch=args.arch,
+        filters=_int_tuple("--filters", args.filters),
+        blocks_per_stage=args.blocks_per_stage,
     )
-    if args.resume:
-        # The saved config wins; only what was given here changes it.
-        over = {
-            "device": args.device,
-            "threads": config.threads,
-            "epochs": args.epochs,
-            "time_budget_min": args.time_budget_min,
-        }
+    if args.resume:  # the saved config wins; epochs, budget, device and threads may change
         from mapkit.train.checkpoint import load_checkpoint
+        from mapkit.train.loop import resolve_config
 
-        saved = TrainConfig(**load_checkpoint(last_path(out))["train_config"])
-        config = TrainConfig(
-            **{
-                **{k: getattr(saved, k) for k in saved.__dataclass_fields__},
-                **{k: v for k, v in over.items() if v is not None},
-            }
-        )
-    _say(f"dataset {dataset}")
-    _say(
+        config = resolve_config(config, load_checkpoint(last_path(out)))
+    rank0 = int(os.environ.get("RANK", "0")) == 0  # under torchrun only rank 0 talks
+    say = _say if rank0 else (lambda _msg: None)
+    say(f"dataset {dataset}")
+    say(
         f"preset  {config.preset}: {config.epochs} epochs"
         + (f", budget {config.time_budget_min:g} min" if config.time_budget_min else "")
         + f", batch {config.batch_size}, {config.optimizer} lr {config.lr:g}, split {config.split}, "
         f"seed {config.seed}, {config.threads} threads"
         + (f", resuming from {last_path(out)}" if args.resume else "")
     )
-    res = train(dataset, out, config, resume=args.resume, progress=not args.quiet)
+    res = train(dataset, out, config, resume=args.resume, progress=not args.quiet and rank0)
     f = res.final
-    _say(
+    say(
         f"trained {res.epochs} epochs ({res.stopped}) in {res.seconds:.1f} s, {res.samples_per_s:.0f} samples/s; "
         f"best val mean {res.best_val_m * 100:.2f} cm; last: mean {f.get('val_mean_m', math.nan) * 100:.2f} cm, "
         f"median {f.get('val_median_m', math.nan) * 100:.2f}, p90 {f.get('val_p90_m', math.nan) * 100:.2f}, "
         f"p99 {f.get('val_p99_m', math.nan) * 100:.2f} cm"
     )
-    _say(f"wrote   {res.best_path} (best), {res.last_path} (last), {res.history_path}")
-    ws = record(model=res.best_path)
-    _say(f"recorded model in {ws.path}")
+    say(f"wrote   {res.best_path} (best), {res.last_path} (last), {res.history_path}")
+    if rank0:
+        ws = record(model=res.best_path)
+        say(f"recorded model in {ws.path}")
     return 0
 
 
@@ -679,7 +892,8 @@ def _add_train(sub: argparse._SubParsersAction[_Parser]) -> None:
         "  mapkit train -o model.pt                          # the dataset in mapkit.yaml, fast preset\n"
         "  mapkit train data/apartment -o model.pt --time-budget-min 15\n"
         "  mapkit train data/apartment -o paper.pt --preset paper --device cuda\n"
-        "  mapkit train data/apartment -o model.pt --resume  # continue a killed run",
+        "  mapkit train data/apartment -o model.pt --resume  # continue a killed run\n"
+        "  torchrun --nproc_per_node 2 -m mapkit.train data/apartment -o model.pt  # DDP, 2 processes",
         formatter_class=_fmt(),
     )
     p.add_argument(
@@ -701,6 +915,17 @@ def _add_train(sub: argparse._SubParsersAction[_Parser]) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto", help="default %(default)s")
     p.add_argument("--threads", type=int, help="torch CPU threads (default: the idle cores)")
+    p.add_argument("--batch-size", type=int, metavar="N", help="global batch size (default: the preset's)")
+    p.add_argument("--lr", type=float, metavar="LR", help="(peak) learning rate (default: the preset's)")
+    p.add_argument(
+        "--precision",
+        choices=["auto", "fp32", "bf16"],
+        help="bf16 autocast; auto: on CUDA and on CPUs with native bf16 (default: the preset's)",
+    )
+    net = p.add_argument_group("network (default: the preset's)")
+    net.add_argument("--arch", choices=["resnet", "shallow"], help="the paper's resnet or its shallow model")
+    net.add_argument("--filters", metavar="W,W,W", help="stage widths, e.g. 16,32,64 (shallow: one width)")
+    net.add_argument("--blocks-per-stage", type=int, metavar="N", help="resnet blocks per stage (paper: 3)")
     p.add_argument("--resume", action="store_true", help="continue from the .last.pt checkpoint")
     p.add_argument("--force", action="store_true", help="overwrite an existing checkpoint")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -762,6 +987,7 @@ def build_parser() -> _Parser:
     _add_clean(sub)
     _add_generate(sub)
     _add_synth(sub)
+    _add_simulate(sub)
     _add_train(sub)
     _add_export(sub)
     return parser

@@ -7,8 +7,9 @@
 * ``"ros1"``: a ROS 1 ``.bag`` (format 2.0).
 
 holding LaserScan topics (:class:`ScanSpec`), a ``/tf_static`` tree (:class:`StaticTF`),
-optionally transforms on ``/tf`` and a ``std_msgs/String`` topic. Stamps are integer
-nanoseconds.
+optionally transforms on ``/tf``, pose topics (:class:`PoseTopic`: PoseStamped,
+PoseWithCovarianceStamped, Odometry, TransformStamped) and a ``std_msgs/String`` topic.
+Stamps are integer nanoseconds.
 """
 
 from __future__ import annotations
@@ -52,6 +53,34 @@ class ScanSpec:
         if self.miss_every > 0:
             r[:: self.miss_every] = self.miss_value
         return r
+
+
+PoseKind = Literal["PoseStamped", "PoseWithCovarianceStamped", "Odometry", "TransformStamped"]
+POSE_MSGTYPES: dict[str, str] = {
+    "PoseStamped": "geometry_msgs/msg/PoseStamped",
+    "PoseWithCovarianceStamped": "geometry_msgs/msg/PoseWithCovarianceStamped",
+    "Odometry": "nav_msgs/msg/Odometry",
+    "TransformStamped": "geometry_msgs/msg/TransformStamped",
+}
+
+
+@dataclass(frozen=True)
+class PoseTopic:
+    """A pose topic: ``poses`` are ``(stamp_ns, x, y, yaw)`` of ``child_frame_id`` in ``frame_id``.
+
+    ``child_frame_id`` is written only by the types that have one (Odometry, TransformStamped).
+    Log times equal the stamps.
+    """
+
+    topic: str = "/ground_truth"
+    kind: PoseKind = "PoseStamped"
+    frame_id: str = "map"
+    child_frame_id: str = "base_link"
+    poses: tuple[tuple[int, float, float, float], ...] = ()
+
+    @property
+    def msgtype(self) -> str:
+        return POSE_MSGTYPES[self.kind]
 
 
 @dataclass(frozen=True)
@@ -126,6 +155,35 @@ class _Msgs:
             )
         return t["tf2_msgs/msg/TFMessage"](transforms=items)
 
+    def pose_message(self, spec: PoseTopic, stamp_ns: int, x: float, y: float, yaw: float) -> Any:
+        t = self.t
+        q = t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
+        header = self.header(stamp_ns, spec.frame_id)
+        if spec.kind == "TransformStamped":
+            return t["geometry_msgs/msg/TransformStamped"](
+                header=header,
+                child_frame_id=spec.child_frame_id,
+                transform=t["geometry_msgs/msg/Transform"](
+                    translation=t["geometry_msgs/msg/Vector3"](x=x, y=y, z=0.0), rotation=q
+                ),
+            )
+        pose = t["geometry_msgs/msg/Pose"](
+            position=t["geometry_msgs/msg/Point"](x=x, y=y, z=0.0), orientation=q
+        )
+        if spec.kind == "PoseStamped":
+            return t["geometry_msgs/msg/PoseStamped"](header=header, pose=pose)
+        cov = np.zeros(36, dtype=np.float64)
+        with_cov = t["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov)
+        if spec.kind == "PoseWithCovarianceStamped":
+            return t["geometry_msgs/msg/PoseWithCovarianceStamped"](header=header, pose=with_cov)
+        zero = t["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
+        twist = t["geometry_msgs/msg/TwistWithCovariance"](
+            twist=t["geometry_msgs/msg/Twist"](linear=zero, angular=zero), covariance=cov
+        )
+        return t["nav_msgs/msg/Odometry"](
+            header=header, child_frame_id=spec.child_frame_id, pose=with_cov, twist=twist
+        )
+
     def string(self, text: str) -> Any:
         return self.t["std_msgs/msg/String"](data=text)
 
@@ -136,6 +194,7 @@ def _records(
     static_tfs: Sequence[StaticTF],
     tf: Sequence[Sequence[StaticTF]],
     chatter: bool,
+    poses: Sequence[PoseTopic] = (),
 ) -> list[tuple[str, str, int, Any]]:
     """``(topic, msgtype, log_time_ns, message)`` in time order."""
     rec: list[tuple[str, str, int, Any]] = []
@@ -150,6 +209,10 @@ def _records(
         for k in range(spec.n_messages):
             t = T0_NS + 5 + j + k * SCAN_PERIOD_NS
             rec.append((spec.topic, "sensor_msgs/msg/LaserScan", t, m.scan(spec, k, t)))
+    for pose_spec in poses:
+        for stamp, x, y, yaw in pose_spec.poses:
+            msg = m.pose_message(pose_spec, stamp, x, y, yaw)
+            rec.append((pose_spec.topic, pose_spec.msgtype, stamp, msg))
     rec.sort(key=lambda r: r[2])
     return rec
 
@@ -162,14 +225,16 @@ def write_bag(
     static_tfs: Sequence[StaticTF] = (),
     tf: Sequence[Sequence[StaticTF]] = (),
     chatter: bool = True,
+    poses: Sequence[PoseTopic] = (),
 ) -> Path:
     """Write a recording at ``path`` (a file for ``mcap``/``ros1``, a directory otherwise).
 
-    ``tf`` is a list of ``/tf`` messages, each a list of transforms, 0.1 s apart.
-    Returns ``path``.
+    ``tf`` is a list of ``/tf`` messages, each a list of transforms, stamped
+    ``T0_NS + 2 + i * SCAN_PERIOD_NS`` (0.1 s apart). Scan ``k`` of the ``j``-th
+    :class:`ScanSpec` is stamped ``T0_NS + 5 + j + k * SCAN_PERIOD_NS``. Returns ``path``.
     """
     m = _Msgs(ros1=kind == "ros1")
-    records = _records(m, scans, static_tfs, tf, chatter)
+    records = _records(m, scans, static_tfs, tf, chatter, poses)
     if kind == "ros1":
         with Writer1(path) as w1:
             conns1: dict[str, Any] = {}

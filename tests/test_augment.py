@@ -92,7 +92,9 @@ def test_training_with_effects_and_fresh_poses_is_deterministic(ds_path: Path, t
     cfg2 = TrainConfig(**{**cfg.__dict__, "fresh_poses": False})
     c = train(ds_path, tmp_path / "c.pt", cfg2, progress=False)
     assert c.epochs == 2 and np.isfinite(c.best_val_m)
-    r = train(ds_path, tmp_path / "c.pt", TrainConfig(**{**cfg2.__dict__, "epochs": 3}), resume=True, progress=False)
+    r = train(
+        ds_path, tmp_path / "c.pt", TrainConfig(**{**cfg2.__dict__, "epochs": 3}), resume=True, progress=False
+    )
     assert r.epochs == 3
 
 

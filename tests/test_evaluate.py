@@ -1,0 +1,270 @@
+"""`evaluate`: a simulated recording end to end, the cleaned-map frame, bad input, the command."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from numpy.typing import ArrayLike, NDArray
+
+from mapkit.bags import read_scans
+from mapkit.clean import CleanOptions, clean_map
+from mapkit.deskew import deskew
+from mapkit.errors import MapkitError, OutputExistsError, UsageError
+from mapkit.evaluate.cli import main as evaluate_main
+from mapkit.evaluate.run import EvaluateOptions, EvaluationError, evaluate_recording, resample_to_model
+from mapkit.generate import generate_apartment
+from mapkit.geometry import Pose2D, se2_compose
+from mapkit.localize import Hypotheses
+from mapkit.occmap import load_map, save_map
+from mapkit.scanner import ScannerModel, scanner_preset
+from mapkit.simulate import SimulateOptions, simulate
+from mapkit.synth import SynthOptions, synthesize
+from mapkit.train.infer import NetLocalizer
+from mapkit.train.loop import train
+from tests.bagutil import T0_NS, PoseTopic, ScanSpec, write_bag
+from tests.conftest import shared_path
+from tests.test_train import TINY
+
+torch.set_num_threads(1)
+
+SCANNER = scanner_preset("lds-01")
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A small apartment, a model trained on it, and a 40-scan simulated drive through it."""
+    root = tmp_path_factory.mktemp("evaluate")
+    yaml_path = save_map(generate_apartment(2, size_m=(8.0, 6.0), seed=0), root / "apt.yaml")[0]
+    m = load_map(yaml_path)
+    ds = synthesize(m, SCANNER, root / "ds", SynthOptions(n=3000, seed=0), threads=1).path
+    model = train(ds, root / "model.pt", TINY, progress=False).best_path
+    bag = root / "run.mcap"
+    simulate(m, SCANNER, bag, SimulateOptions(n_scans=40, seed=1), threads=1)
+    return {"root": root, "map": yaml_path, "model": model, "bag": bag}
+
+
+def _rows(report: Path) -> list[dict[str, str]]:
+    with (report / "errors.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_simulated_recording_end_to_end(world: dict[str, Path]) -> None:
+    out = world["root"] / "report"
+    rep = evaluate_recording(world["bag"], world["model"], out, map_path=world["map"], progress=False)
+    doc = json.loads((out / "summary.json").read_text())
+    assert doc["scans"]["read"] == 40 and doc["scans"]["localized"] == 40
+    files = {p.name for p in out.iterdir()}
+    assert {"summary.json", "errors.csv", "trajectory_est.tum", "trajectory_gt.tum", "index.html"} <= files
+    assert len([f for f in files if f.endswith(".png")]) == 5
+    # the estimates are the network's on the recorded scans at the ground-truth heading
+    scans = read_scans(world["bag"])
+    rows = _rows(out)
+    assert [int(r["stamp_ns"]) for r in rows] == scans.stamp_ns.tolist()
+    gt = np.array([[float(r["gt_x_m"]), float(r["gt_y_m"]), float(r["gt_yaw_rad"])] for r in rows])
+    est = np.array([[float(r["est_x_m"]), float(r["est_y_m"])] for r in rows])
+    loc = NetLocalizer.from_checkpoint(world["model"])
+    want = loc.localize(scans.ranges_m, yaw_rad=gt[:, 2]).best()
+    np.testing.assert_allclose(est, want[:, :2], atol=1e-6)
+    err = np.linalg.norm(est - gt[:, :2], axis=1)
+    assert rep.summary.position_error_m.mean == pytest.approx(err.mean(), rel=1e-6)
+    # a model that learned something: far better than guessing the map centre
+    m = load_map(world["map"])
+    centre = np.array([m.width_px, m.height_px]) * m.resolution_m / 2
+    assert err.mean() < 0.5 * np.linalg.norm(gt[:, :2] - centre, axis=1).mean()
+    assert doc["latency"]["scans_per_s"] > 0 and doc["latency"]["median_ms"] > 0
+
+
+class Oracle:
+    """A test Localizer: the true base pose in its map frame plus a fixed offset in the robot frame."""
+
+    def __init__(self, true_T_map_base: NDArray[np.float64], offset: tuple[float, float]) -> None:
+        self.truth = true_T_map_base
+        self.offset = np.array([offset[0], offset[1], 0.0])
+        self.calls = 0
+
+    @property
+    def scanner(self) -> ScannerModel:
+        return SCANNER
+
+    @property
+    def needs_yaw(self) -> bool:
+        return True
+
+    def localize(self, ranges_m: ArrayLike, *, yaw_rad: ArrayLike | None = None) -> Hypotheses:
+        n = np.asarray(ranges_m).shape[0]
+        if n == len(self.truth):  # the batched pass; later calls are the one-scan latency probes
+            poses = se2_compose(self.truth, self.offset)
+        else:
+            poses = np.zeros((n, 3))
+        return Hypotheses(poses[:, None, :], np.ones((n, 1)), heading_estimated=False)
+
+
+def test_ground_truth_follows_the_cleaned_maps_frame(tmp_path: Path) -> None:
+    """A drive recorded in a tilted map, evaluated against the tilted map and against its
+    deskewed copy: the same errors, because the ground truth is carried into the clean frame."""
+    straight = generate_apartment(2, size_m=(8.0, 6.0), seed=0)
+    tilted, _, _ = deskew(straight, angle_deg=-9.0)  # the "GMapping" map, 9 degrees off
+    tilted_yaml = save_map(tilted, tmp_path / "tilted.yaml")[0]
+    cleaned = clean_map(load_map(tilted_yaml), CleanOptions())
+    assert abs(math.degrees(cleaned.T_clean_source.yaw_rad)) > 5
+    clean_yaml = save_map(cleaned.cleaned, tmp_path / "clean.yaml")[0]
+    bag = tmp_path / "run.mcap"
+    res = simulate(load_map(tilted_yaml), SCANNER, bag, SimulateOptions(n_scans=30, seed=2), threads=1)
+    truth_tilted = res.trajectory.T_map_base
+    truth_clean = se2_compose(cleaned.T_clean_source.as_array(), truth_tilted)
+    offset = (0.07, -0.03)
+    a = evaluate_recording(
+        bag, Oracle(truth_tilted, offset), tmp_path / "a", map_path=tilted_yaml, progress=False
+    )
+    b = evaluate_recording(
+        bag, Oracle(truth_clean, offset), tmp_path / "b", map_path=clean_yaml, progress=False
+    )
+    ea = np.array([float(r["error_m"]) for r in _rows(tmp_path / "a")])
+    eb = np.array([float(r["error_m"]) for r in _rows(tmp_path / "b")])
+    np.testing.assert_allclose(ea, math.hypot(*offset), atol=1e-6)
+    np.testing.assert_allclose(eb, ea, atol=1e-6)
+    assert a.summary.position_error_m.mean == pytest.approx(b.summary.position_error_m.mean, abs=1e-6)
+    # ground truth in the report is in each map's own frame
+    gb = np.array([[float(r["gt_x_m"]), float(r["gt_y_m"])] for r in _rows(tmp_path / "b")])
+    np.testing.assert_allclose(gb, truth_clean[:, :2], atol=1e-6)
+
+
+def test_resampling_onto_the_models_beams() -> None:
+    fine = ScannerModel.from_increment("fine", -math.pi, math.radians(0.5), 720, 0.1, 10.0)
+    coarse = ScannerModel.from_increment("coarse", 0.0, math.radians(1.0), 360, 0.1, 10.0)
+    r = np.tile(np.arange(720, dtype=np.float32), (2, 1))
+    out, worst = resample_to_model(r, fine, coarse)
+    assert out.shape == (2, 360) and worst < 1e-6
+    assert out[0, 0] == 360 and out[0, 90] == 540  # 0 deg is fine beam 360, 90 deg beam 540
+    half = ScannerModel.from_increment("half", -math.pi / 2, math.radians(1.0), 181, 0.1, 10.0)
+    with pytest.raises(EvaluationError, match="does not cover 179 of the model's 360 beams"):
+        resample_to_model(np.zeros((1, 181), np.float32), half, coarse)
+    mounted = ScannerModel.from_increment(
+        "m", 0.0, math.radians(1.0), 360, 0.1, 10.0, T_base_laser=Pose2D(0, 0, math.radians(90))
+    )
+    out, _ = resample_to_model(np.tile(np.arange(360, dtype=np.float32), (1, 1)), mounted, coarse)
+    assert out[0, 90] == 0  # the model's 90 deg (base frame) is the mounted laser's beam 0
+
+
+def test_bad_inputs_are_one_line_errors(world: dict[str, Path], tmp_path: Path) -> None:
+    ok = dict(map_path=world["map"], progress=False)
+    with pytest.raises(MapkitError, match=r"does not exist|no such"):
+        evaluate_recording(tmp_path / "nope.mcap", world["model"], tmp_path / "r1", **ok)  # type: ignore[arg-type]
+    not_a_bag = tmp_path / "dir"
+    not_a_bag.mkdir()
+    with pytest.raises(MapkitError, match="not a"):
+        evaluate_recording(not_a_bag, world["model"], tmp_path / "r2", **ok)  # type: ignore[arg-type]
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(MapkitError, match="not a mapkit checkpoint"):
+        evaluate_recording(world["bag"], junk, tmp_path / "r3", **ok)  # type: ignore[arg-type]
+    other = save_map(generate_apartment(2, size_m=(8.0, 6.0), seed=5), tmp_path / "other.yaml")[0]
+    with pytest.raises(EvaluationError, match="trained on another map"):
+        evaluate_recording(world["bag"], world["model"], tmp_path / "r4", map_path=other, progress=False)
+    exists = tmp_path / "exists"
+    exists.mkdir()
+    with pytest.raises(OutputExistsError):
+        evaluate_recording(world["bag"], world["model"], exists, **ok)  # type: ignore[arg-type]
+    with pytest.raises(UsageError, match="--heading gt"):
+        evaluate_recording(
+            world["bag"], world["model"], tmp_path / "r5", options=EvaluateOptions(heading="model"), **ok
+        )  # type: ignore[arg-type]
+    for name in ("r1", "r2", "r3", "r4", "r5"):
+        assert not (tmp_path / name).exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no half-written report
+
+
+LDS = ScanSpec(angle_min=0.0, angle_increment=2 * math.pi / 360, count=360, range_min=0.12, range_max=3.5)
+
+
+def _bag(tmp: Path, name: str, **kw: object) -> Path:
+    return write_bag(tmp / name, "mcap", **{"chatter": False, **kw})  # type: ignore[arg-type]
+
+
+def test_recordings_that_cannot_be_evaluated(world: dict[str, Path], tmp_path: Path) -> None:
+    ok = dict(map_path=world["map"], progress=False)
+    far = PoseTopic(poses=tuple((T0_NS + 10**10 + k, 1.0, 1.0, 0.0) for k in range(3)))  # 10 s later
+    cases = [
+        (_bag(tmp_path, "no_scan.mcap", scans=(), chatter=True), "no sensor_msgs/LaserScan"),
+        (
+            _bag(tmp_path, "two.mcap", scans=(LDS, dataclasses.replace(LDS, topic="/scan2"))),
+            "2 sensor_msgs/LaserScan topics",
+        ),
+        (_bag(tmp_path, "no_gt.mcap", scans=(LDS,)), "no ground truth"),
+        (_bag(tmp_path, "late_gt.mcap", scans=(LDS,), poses=(far,)), "no scan has ground truth within"),
+    ]
+    for k, (bag, match) in enumerate(cases):
+        with pytest.raises(MapkitError, match=match):
+            evaluate_recording(bag, world["model"], tmp_path / f"r{k}", **ok)  # type: ignore[arg-type]
+        assert not (tmp_path / f"r{k}").exists()
+    # with the right topic, the two-topic bag is fine up to its (missing) ground truth
+    with pytest.raises(MapkitError, match="no ground truth"):
+        evaluate_recording(
+            cases[1][0], world["model"], tmp_path / "r", options=EvaluateOptions(scan_topic="/scan2"), **ok
+        )  # type: ignore[arg-type]
+    # ground truth up to 0.2 s: the scan after its end is counted as skipped, with its reason
+    near = PoseTopic(poses=tuple((T0_NS + k * 100_000_000, 1.0 + 0.1 * k, 1.0, 0.0) for k in range(3)))
+    rep = evaluate_recording(
+        _bag(tmp_path, "partial.mcap", scans=(LDS,), poses=(near,)),
+        world["model"],
+        tmp_path / "partial",
+        options=EvaluateOptions(max_dt_s=0.2),
+        **ok,  # type: ignore[arg-type]
+    )
+    assert rep.summary.counts.read == 3 and rep.summary.counts.localized == 2
+    assert dict(rep.summary.counts.skipped_reasons) == {
+        "no ground truth within max_dt (after the ground truth ends)": 1
+    }
+
+
+def test_command_line(world: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "rep"
+    args = [
+        str(world["bag"]),
+        "--model",
+        str(world["model"]),
+        "--map",
+        str(world["map"]),
+        "-o",
+        str(out),
+        "--quiet",
+    ]
+    assert evaluate_main(args) == 0
+    text = capsys.readouterr().out
+    assert "40 read, 40 localized" in text and "index.html" in text
+    assert evaluate_main(args) == 2  # exists
+    assert "already exists" in capsys.readouterr().err
+    assert evaluate_main([*args, "--force"]) == 0
+    capsys.readouterr()
+    assert (
+        evaluate_main(
+            [str(tmp_path / "missing.mcap"), "--model", str(world["model"]), "-o", str(tmp_path / "x")]
+        )
+        == 2
+    )
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("evaluate: error:")
+    with pytest.raises(SystemExit) as e:
+        evaluate_main(["--help"])
+    assert e.value.code == 0
+    assert "examples:" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "rel, match",
+    [
+        ("bags/scan_tools_demo_unreadable.bag", r"bag|read"),
+        ("intel/intel_map.yaml", "not a"),
+    ],
+)
+def test_real_bad_bags(world: dict[str, Path], tmp_path: Path, rel: str, match: str) -> None:
+    path = shared_path(rel)
+    with pytest.raises(MapkitError, match=match):
+        evaluate_recording(path, world["model"], tmp_path / "r", map_path=world["map"], progress=False)
