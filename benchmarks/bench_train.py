@@ -10,6 +10,10 @@
    included): one scan at a time (median, p99 over 1,000 calls) and batches of 4,096, for
    PyTorch and for the exported ONNX model in onnxruntime.
 
+Environment: ``MAPKIT_BENCH_TRAIN_MIN`` (budget, default 15), ``MAPKIT_BENCH_TRAIN_SPLITS``
+(default ``random,spatial``), ``MAPKIT_BENCH_TRAIN_THREADS`` (default: the idle cores),
+``MAPKIT_BENCH_TRAIN_OUT`` (file name under results/, default train.json).
+
 Threads: training uses the idle cores (``mapkit.threads.choose_threads``; recorded with the
 1-minute load before and after), single-scan latency one thread, batched inference the same
 threads as training. Writes benchmarks/results/train.json.
@@ -157,7 +161,7 @@ def inference(ckpt: Path, ds: Path, threads: int) -> dict[str, Any]:
 def main() -> None:
     minutes = float(os.environ.get("MAPKIT_BENCH_TRAIN_MIN", "15"))
     splits = os.environ.get("MAPKIT_BENCH_TRAIN_SPLITS", "random,spatial").split(",")
-    threads = choose_threads(None)
+    threads = int(os.environ.get("MAPKIT_BENCH_TRAIN_THREADS", "0")) or choose_threads(None)
     result: dict[str, Any] = {
         "tool": f"mapkit {__version__}",
         "torch": torch.__version__,
@@ -181,14 +185,15 @@ def main() -> None:
     r0 = result["runs"][0]
     inf = result["inference"]
     result["pass"] = {
-        "cpu_mean": r0["best"]["val_mean_m"] <= TARGET_MEAN_M,
-        "cpu_p99": r0["best"]["val_p99_m"] <= TARGET_P99_M,
+        f"cpu_{r0['split']}_mean": r0["best"]["val_mean_m"] <= TARGET_MEAN_M,
+        f"cpu_{r0['split']}_p99": r0["best"]["val_p99_m"] <= TARGET_P99_M,
         "single_scan_2ms": inf["torch_single_scan"]["median_ms"] <= 2.0,
         "batched_5000": inf["torch_batched_scans_per_s"] >= 5000,
     }
     (HERE / "results").mkdir(exist_ok=True)
-    atomic_write_text(HERE / "results" / "train.json", json.dumps(result, indent=1) + "\n")
-    print(f"wrote {HERE / 'results' / 'train.json'}", flush=True)
+    out = HERE / "results" / os.environ.get("MAPKIT_BENCH_TRAIN_OUT", "train.json")
+    atomic_write_text(out, json.dumps(result, indent=1) + "\n")
+    print(f"wrote {out}", flush=True)
 
 
 if __name__ == "__main__":

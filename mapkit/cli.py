@@ -21,6 +21,7 @@ from mapkit.errors import MapkitError, UsageError
 __all__ = ["main"]
 
 if TYPE_CHECKING:
+    from mapkit.effects import SensorEffects
     from mapkit.scanner import ScannerModel as ScannerModelT
 
 Handler = Callable[[argparse.Namespace], int]
@@ -819,9 +820,23 @@ def _int_tuple(option: str, text: str | None) -> tuple[int, ...] | None:
     return values
 
 
+def _train_effects(args: argparse.Namespace) -> SensorEffects | None:
+    """The on-the-fly sensor effects of ``mapkit train`` (None: the preset's, i.e. none)."""
+    from mapkit.effects import SensorEffects
+
+    given = {
+        "noise_sigma_m": args.aug_noise_sigma,
+        "dropout_prob": args.aug_dropout,
+        "spurious_prob": args.aug_spurious,
+        "obstacle_fraction": args.aug_obstacles,
+    }
+    given = {k: v for k, v in given.items() if v is not None}
+    return SensorEffects(**given) if given else None
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from mapkit.threads import choose_threads
-    from mapkit.train.loop import TrainConfig, last_path, train
+    from mapkit.train.loop import UNLIMITED_EPOCHS, TrainConfig, last_path, train
     from mapkit.workspace import record
 
     dataset = _given_or_recorded(args.dataset, ("dataset",), "dataset", "mapkit train DATASET -o model.pt")
@@ -849,6 +864,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         arch=args.arch,
         filters=_int_tuple("--filters", args.filters),
         blocks_per_stage=args.blocks_per_stage,
+        fresh_poses=True if args.fresh_poses else None,
+        augment=_train_effects(args),
     )
     if args.resume:  # the saved config wins; epochs, budget, device and threads may change
         from mapkit.train.checkpoint import load_checkpoint
@@ -859,12 +876,22 @@ def _cmd_train(args: argparse.Namespace) -> int:
     say = _say if rank0 else (lambda _msg: None)
     say(f"dataset {dataset}")
     say(
-        f"preset  {config.preset}: {config.epochs} epochs"
+        f"preset  {config.preset}: "
+        + ("epochs until the budget" if config.epochs == UNLIMITED_EPOCHS else f"{config.epochs} epochs")
         + (f", budget {config.time_budget_min:g} min" if config.time_budget_min else "")
         + f", batch {config.batch_size}, {config.optimizer} lr {config.lr:g}, split {config.split}, "
         f"seed {config.seed}, {config.threads} threads"
         + (f", resuming from {last_path(out)}" if args.resume else "")
     )
+    if config.fresh_poses or not config.augment.is_noop():
+        fx = {
+            k: v
+            for k, v in config.augment.as_dict().items()
+            if v and k.endswith(("_m", "_prob", "_fraction"))
+        }
+        say(
+            f"data    {'fresh poses every epoch' if config.fresh_poses else 'stored scans'}; effects {fx or 'none'}"
+        )
     res = train(dataset, out, config, resume=args.resume, progress=not args.quiet and rank0)
     f = res.final
     say(
@@ -893,6 +920,7 @@ def _add_train(sub: argparse._SubParsersAction[_Parser]) -> None:
         "  mapkit train data/apartment -o model.pt --time-budget-min 15\n"
         "  mapkit train data/apartment -o paper.pt --preset paper --device cuda\n"
         "  mapkit train data/apartment -o model.pt --resume  # continue a killed run\n"
+        "  mapkit train data/office -o robust.pt --fresh-poses --aug-noise-sigma 0.02 --aug-obstacles 0.3\n"
         "  torchrun --nproc_per_node 2 -m mapkit.train data/apartment -o model.pt  # DDP, 2 processes",
         formatter_class=_fmt(),
     )
@@ -921,6 +949,18 @@ def _add_train(sub: argparse._SubParsersAction[_Parser]) -> None:
         "--precision",
         choices=["auto", "fp32", "bf16"],
         help="bf16 autocast; auto: on CUDA and on CPUs with native bf16 (default: the preset's)",
+    )
+    aug = p.add_argument_group("data beyond the stored scans (all off by default; docs/training.md)")
+    aug.add_argument(
+        "--fresh-poses",
+        action="store_true",
+        help="new training poses every epoch, raycast in the dataset's map",
+    )
+    aug.add_argument("--aug-noise-sigma", type=float, metavar="M", help="Gaussian range noise on every batch")
+    aug.add_argument("--aug-dropout", type=float, metavar="P", help="probability that a beam returns nothing")
+    aug.add_argument("--aug-spurious", type=float, metavar="P", help="probability of a spurious short return")
+    aug.add_argument(
+        "--aug-obstacles", type=float, metavar="F", help="fraction of scans with unmapped people and boxes"
     )
     net = p.add_argument_group("network (default: the preset's)")
     net.add_argument("--arch", choices=["resnet", "shallow"], help="the paper's resnet or its shallow model")

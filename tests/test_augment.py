@@ -108,3 +108,21 @@ def test_missing_map_is_one_clear_error(ds_path: Path, tmp_path: Path) -> None:
         Augmenter.for_dataset(open_dataset(copy), SensorEffects(), fresh=True, split="random")
     # effects that need no map still work
     Augmenter.for_dataset(open_dataset(copy), SensorEffects(noise_sigma_m=0.01), fresh=False, split="random")
+
+
+def test_train_command_takes_the_augmentation_options(
+    ds_path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from mapkit.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "m.pt"
+    args = ["train", str(ds_path), "-o", str(out), "--epochs", "1", "--threads", "1", "--quiet"]
+    args += ["--fresh-poses", "--aug-noise-sigma", "0.02", "--aug-obstacles", "0.25", "--batch-size", "64"]
+    assert main(args) == 0
+    assert "fresh poses every epoch" in capsys.readouterr().out
+    cfg = load_checkpoint(out)["train_config"]
+    assert cfg["fresh_poses"] is True and cfg["batch_size"] == 64
+    assert cfg["augment"]["noise_sigma_m"] == 0.02 and cfg["augment"]["obstacle_fraction"] == 0.25
+    assert main([*args[:-2], "--aug-dropout", "2", "--force"]) == 2
+    assert "probability" in capsys.readouterr().err

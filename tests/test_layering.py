@@ -32,6 +32,11 @@ CORE = [
     "mapkit.dataset",
     "mapkit.preview",
     "mapkit.synth",
+    "mapkit.localize",
+    "mapkit.simulate",
+    "mapkit.degrade",
+    "mapkit.evaluate.groundtruth",
+    "mapkit.evaluate.metrics",
 ]
 HEAVY = ("torch", "rosbags", "matplotlib", "open3d")
 
@@ -45,6 +50,15 @@ def test_core_module_imports_no_heavy_packages(module: str) -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "", f"{module} imports {out.stdout.strip()}"
+
+
+def test_training_imports_no_rosbags_or_matplotlib() -> None:
+    code = (
+        "import sys, mapkit.train.loop, mapkit.train.infer, mapkit.train.export, mapkit.evaluate.report\n"
+        "print(','.join(sorted(m for m in sys.modules if m.split('.')[0] in ('rosbags', 'matplotlib'))))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "", f"training or report modules import {out.stdout.strip()} at module level"
 
 
 def test_command_line_help_stays_light() -> None:

@@ -30,19 +30,28 @@ echo "== 3. clean it (mapkit clean): the tilt it must find is 6 deg"
 "$mapkit" clean apartment_slam.yaml -o apartment_slam_clean.yaml --force
 
 echo
-echo "== 4. synthesize a dataset on the bundled apartment (paper scanner: 360 beams, heading known)"
-"$mapkit" synth --map apartment.yaml --n 5000 --seed 0 -o apartment_ds --force
+echo "== 4. synthesize the paper's dataset on the bundled apartment (50,000 scans, 360 beams, heading known)"
+"$mapkit" synth --map apartment.yaml --n 50000 --seed 0 -o apartment_ds --force
 
 echo
-echo "== 5. train a short CPU run on it (fast preset, 30 s budget) and export it to ONNX"
-"$mapkit" train apartment_ds -o apartment_model.pt --time-budget-min 0.5 --force --quiet
+echo "== 5. train a short CPU run on it (fast preset, ${DEMO_TRAIN_MIN:=3} min budget) and export it to ONNX"
+"$mapkit" train apartment_ds -o apartment_model.pt --time-budget-min "$DEMO_TRAIN_MIN" --force --quiet
 "$mapkit" export apartment_model.pt -o apartment_model.onnx --force
+
+echo
+echo "== 6. simulate a robot run through the apartment (60 s at 10 Hz) and record it as MCAP"
+"$mapkit" simulate --map apartment.yaml --duration 60 -o apartment_run.mcap --force --quiet
+
+echo
+echo "== 7. evaluate the model on the recording against its ground truth"
+"$root/$VENV/bin/evaluate" apartment_run.mcap --model apartment_model.pt --map apartment.yaml -o apartment_report --force --quiet
 
 if [ -f "$root/../shared/data/intel/intel_map.yaml" ]; then
     echo
-    echo "== 6. clean the real Intel Research Lab map from ../shared/data"
+    echo "== 8. clean the real Intel Research Lab map from ../shared/data (docs/evaluation.md trains and evaluates on it)"
     "$mapkit" clean "$root/../shared/data/intel/intel_map.yaml" -o intel_clean.yaml --force
 fi
 
 echo
-echo "demo done: maps, pictures and the dataset in $root/$out/ (open *_before_after.png, apartment_ds/preview.png, apartment_model.curves.png)"
+echo "demo done: everything is in $root/$out/; the evaluation report is $root/$out/apartment_report/index.html"
+echo "(also: *_before_after.png, apartment_ds/preview.png, apartment_model.curves.png, apartment_model.worst.png)"

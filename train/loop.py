@@ -47,6 +47,7 @@ from mapkit.train.preprocess import InputSpec, TargetNorm
 
 __all__ = [
     "PRESETS",
+    "UNLIMITED_EPOCHS",
     "TrainConfig",
     "TrainResult",
     "history_path",
@@ -57,6 +58,8 @@ __all__ = [
 ]
 
 PRESETS: tuple[str, ...] = ("fast", "paper")
+#: ``epochs`` of a preset given a time budget and no epoch count: the budget ends training.
+UNLIMITED_EPOCHS = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -71,11 +74,11 @@ class TrainConfig:
     lr: float = 3e-3  # peak learning rate (fast) / constant (paper: 1e-3)
     weight_decay: float = 1e-4  # AdamW only
     schedule: Literal["onecycle", "constant"] = "onecycle"
-    warmup_frac: float = 0.3  # one-cycle: share of training spent warming up
+    warmup_frac: float = 0.1  # one-cycle: share of training spent warming up
     arch: Literal["resnet", "shallow"] = "resnet"  # the paper's resnet or its shallow 4-conv model
     in_channels: int = 2  # 2: normalized range + validity; 1: ranges only (the paper's input)
-    blocks_per_stage: int = 2  # resnet blocks per stage (paper: 3); fast uses a smaller network
-    filters: tuple[int, ...] = (16, 32, 64)  # resnet stage widths (paper: 16, 32, 64)
+    blocks_per_stage: int = 1  # resnet blocks per stage (paper: 3); fast: 1 (docs/training.md)
+    filters: tuple[int, ...] = (8, 16, 32)  # resnet stage widths (paper: 16, 32, 64); fast: half
     precision: Literal["auto", "fp32", "bf16"] = "auto"  # auto: bf16 autocast on CUDA and on CPUs
     # with native bf16 (AVX512-BF16 / AMX), else fp32; paper: fp32
     heading: Literal["known"] = "known"  # the paper's: ring placed by map angle from the true yaw
@@ -91,6 +94,8 @@ class TrainConfig:
     def preset_config(cls, name: str, **overrides: Any) -> TrainConfig:
         """The named preset with ``overrides`` applied (``None`` values are ignored)."""
         over = {k: v for k, v in overrides.items() if v is not None}
+        if over.get("time_budget_min") is not None and "epochs" not in over:
+            over["epochs"] = UNLIMITED_EPOCHS  # the budget decides when training ends
         if name == "fast":
             return cls(**{"preset": "fast", **over})
         if name == "paper":
@@ -457,7 +462,7 @@ def _train(
         bar = tqdm(
             batches,
             total=steps_per_epoch,
-            desc=f"epoch {epoch + 1}/{cfg.epochs}",
+            desc=f"epoch {epoch + 1}" + ("" if cfg.epochs == UNLIMITED_EPOCHS else f"/{cfg.epochs}"),
             unit="batch",
             disable=not show,
             leave=False,
@@ -524,8 +529,9 @@ def _train(
                 hist_file, json.dumps({"train_config": cfg_dict, "epochs": history}, indent=1) + "\n"
             )
             if show:
+                of = "" if cfg.epochs == UNLIMITED_EPOCHS else f"/{cfg.epochs}"
                 tqdm.write(
-                    f"epoch {epoch}/{cfg.epochs}  loss {record['train_loss']:.3e}  "
+                    f"epoch {epoch}{of}  loss {record['train_loss']:.3e}  "
                     f"val mean {record['val_mean_m'] * 100:.1f} cm  p99 {record['val_p99_m'] * 100:.1f} cm"
                     + ("  (best)" if is_best else "")
                 )
