@@ -31,6 +31,8 @@ def _cmd(args: argparse.Namespace) -> int:
             map_path = None  # the model's own map
     if args.batch_size < 1:
         raise UsageError(f"--batch-size must be >= 1, got {args.batch_size}")
+    if args.threads is not None and args.threads < 1:
+        raise UsageError(f"--threads must be >= 1, got {args.threads}")
     opts = EvaluateOptions(
         scan_topic=args.scan_topic,
         gt_topic=args.gt_topic,

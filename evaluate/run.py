@@ -216,10 +216,18 @@ def evaluate_recording(
     rows = np.flatnonzero(assoc.valid)
     yaw = gt_base[rows, 2] if heading == "gt" else None
     est = np.full((len(scans), 3), np.nan)
-    t0 = time.perf_counter()
-    hyp = loc.localize(ranges[rows], yaw_rad=yaw)
-    total_s = time.perf_counter() - t0
-    est[rows] = hyp.best()
+    from tqdm import tqdm
+
+    total_s = 0.0
+    chunk = 2048  # scans per progress step (the localizer batches inside)
+    with tqdm(total=rows.size, unit="scan", desc="localize", disable=not progress, leave=False) as bar:
+        for start in range(0, rows.size, chunk):
+            part = rows[start : start + chunk]
+            t0 = time.perf_counter()
+            hyp = loc.localize(ranges[part], yaw_rad=None if yaw is None else yaw[start : start + chunk])
+            total_s += time.perf_counter() - t0
+            est[part] = hyp.best()
+            bar.update(part.size)
     if heading == "gt":
         est[rows, 2] = np.nan  # not estimated: the report measures no heading error
     latency = np.full(len(scans), np.nan)

@@ -884,11 +884,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         + (f", resuming from {last_path(out)}" if args.resume else "")
     )
     if config.fresh_poses or not config.augment.is_noop():
-        fx = {
-            k: v
-            for k, v in config.augment.as_dict().items()
-            if v and k.endswith(("_m", "_prob", "_fraction"))
-        }
+        default = type(config.augment)().as_dict()
+        fx = {k: v for k, v in config.augment.as_dict().items() if v != default[k]}
         say(
             f"data    {'fresh poses every epoch' if config.fresh_poses else 'stored scans'}; effects {fx or 'none'}"
         )

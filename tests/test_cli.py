@@ -143,8 +143,11 @@ def test_no_command_prints_help_and_exits_2(capsys: pytest.CaptureFixture[str]) 
     assert "commands" in capsys.readouterr().err
 
 
-def test_evaluate_entry_point_says_not_available(capsys: pytest.CaptureFixture[str]) -> None:
-    one_line_error(capsys, evaluate_main(["run.mcap"]), "not available")
+def test_evaluate_without_a_model_is_one_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.chdir(tmp_path)  # no mapkit.yaml here: no model to fall back on
+    one_line_error(capsys, evaluate_main(["run.mcap"]), "model")
 
 
 def test_console_script_runs() -> None:
