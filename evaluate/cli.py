@@ -11,7 +11,7 @@ from mapkit.cli import _fmt, _given_or_recorded, _Parser, _say, run
 from mapkit.errors import UsageError
 
 EXAMPLES = """examples:
-  evaluate run.mcap                                        # model and map from mapkit.yaml, report/ here
+  evaluate run.mcap                                        # the model in mapkit.yaml, its map; report/ here
   evaluate intel.mcap --model intel.pt --map intel_clean.yaml -o report/intel
   evaluate robot_bag/ --scan-topic /scan_front --gt-topic /amcl_pose --max-dt 0.1 -o report/amcl
   evaluate run.bag --gt-topic /tf --gt-frame map -o report/tf --force
@@ -23,12 +23,7 @@ def _cmd(args: argparse.Namespace) -> int:
     from mapkit.evaluate.run import EvaluateOptions, evaluate_recording
 
     model = _given_or_recorded(args.model, ("model",), "model", "evaluate BAG --model model.pt")
-    map_path = args.map
-    if map_path is None:
-        try:
-            map_path = _given_or_recorded(None, ("clean_map", "map"), "map", "")
-        except UsageError:
-            map_path = None  # the model's own map
+    map_path = args.map  # None: the map the model was trained on (recorded in the checkpoint)
     if args.batch_size < 1:
         raise UsageError(f"--batch-size must be >= 1, got {args.batch_size}")
     if args.threads is not None and args.threads < 1:
@@ -84,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--map",
         type=Path,
-        help="the map YAML the model was trained on (default: mapkit.yaml's, else the model's own)",
+        help="the map YAML to evaluate in (default: the one the model was trained on)",
     )
     p.add_argument(
         "-o", "--output", type=Path, default=Path("report"), help="report directory (default %(default)s)"

@@ -158,6 +158,8 @@ def evaluate_recording(
         if trained_map is None or not trained_map.get("path"):
             raise UsageError("no --map given and the model does not record its map")
         map_path = Path(trained_map["path"])
+        if not map_path.exists():
+            raise UsageError(f"the model's map {map_path} is not there any more; pass --map")
     m: OccupancyMap = load_map(map_path)
     if trained_map is not None and grid_sha256(m) != trained_map.get("grid_sha256"):
         msg = f"the model {model_path} was trained on another map ({trained_map.get('path')}), not {map_path}"

@@ -243,6 +243,13 @@ def test_command_line(world: dict[str, Path], tmp_path: Path, capsys: pytest.Cap
     assert "already exists" in capsys.readouterr().err
     assert evaluate_main([*args, "--force"]) == 0
     capsys.readouterr()
+    # without --map: the map the model was trained on
+    no_map = [str(world["bag"]), "--model", str(world["model"]), "-o", str(tmp_path / "rep2"), "--quiet"]
+    assert evaluate_main(no_map) == 0
+    assert json.loads((tmp_path / "rep2" / "summary.json").read_text())["inputs"]["map"]["path"] == str(
+        world["map"]
+    )
+    capsys.readouterr()
     assert (
         evaluate_main(
             [str(tmp_path / "missing.mcap"), "--model", str(world["model"]), "-o", str(tmp_path / "x")]
