@@ -417,7 +417,6 @@ def _scanner_from_args(args: argparse.Namespace) -> ScannerModelT:
 def _cmd_synth(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from mapkit.effects import SensorEffects
     from mapkit.generate import bundled_map_path
     from mapkit.occmap import load_map
     from mapkit.sampling import region_mask_from_image, region_mask_from_polygon
@@ -429,14 +428,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         ws = load_workspace()
         map_path = ws.clean_map or bundled_map_path("apartment")
     scanner = _scanner_from_args(args)
-    effects = SensorEffects(
-        noise_sigma_m=args.noise_sigma,
-        noise_sigma_rel=args.noise_rel,
-        dropout_prob=args.dropout,
-        spurious_prob=args.spurious,
-        quantization_m=args.quantization,
-        obstacle_fraction=args.obstacles,
-    )
+    effects = _effects_from_args(args)
     options = SynthOptions(
         n=args.n,
         heading=args.heading,
@@ -579,6 +571,12 @@ def _add_synth(sub: argparse._SubParsersAction[_Parser]) -> None:
         help="block size of the spatially disjoint split (default %(default)s m)",
     )
     g = p.add_argument_group("sensor effects (all off by default)")
+    _add_effect_options(g, "fraction of scans with unmapped people and boxes near the robot")
+    p.set_defaults(func=_cmd_synth)
+
+
+def _add_effect_options(g: argparse._ArgumentGroup, obstacles_help: str) -> None:
+    """The sensor-effect options that ``mapkit synth`` and ``mapkit simulate`` share."""
     g.add_argument("--noise-sigma", type=float, default=0.0, metavar="M", help="Gaussian range noise sigma")
     g.add_argument(
         "--noise-rel", type=float, default=0.0, metavar="F", help="range noise sigma proportional to range"
@@ -592,14 +590,21 @@ def _add_synth(sub: argparse._SubParsersAction[_Parser]) -> None:
     g.add_argument(
         "--quantization", type=float, default=0.0, metavar="M", help="round ranges to multiples of this"
     )
-    g.add_argument(
-        "--obstacles",
-        type=float,
-        default=0.0,
-        metavar="F",
-        help="fraction of scans with unmapped people and boxes near the robot",
+    g.add_argument("--obstacles", type=float, default=0.0, metavar="F", help=obstacles_help)
+
+
+def _effects_from_args(args: argparse.Namespace) -> SensorEffects:
+    """The :class:`~mapkit.effects.SensorEffects` of :func:`_add_effect_options`' options."""
+    from mapkit.effects import SensorEffects
+
+    return SensorEffects(
+        noise_sigma_m=args.noise_sigma,
+        noise_sigma_rel=args.noise_rel,
+        dropout_prob=args.dropout,
+        spurious_prob=args.spurious,
+        quantization_m=args.quantization,
+        obstacle_fraction=args.obstacles,
     )
-    p.set_defaults(func=_cmd_synth)
 
 
 # ------------------------------------------------------------- simulate
@@ -616,7 +621,6 @@ def _parse_xy(text: str) -> tuple[float, float]:
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from mapkit.effects import SensorEffects
     from mapkit.fileio import check_writable
     from mapkit.generate import bundled_map_path
     from mapkit.occmap import load_map
@@ -632,14 +636,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         ws = load_workspace()
         map_path = ws.clean_map or bundled_map_path("apartment")
     scanner = _scanner_from_args(args)
-    effects = SensorEffects(
-        noise_sigma_m=args.noise_sigma,
-        noise_sigma_rel=args.noise_rel,
-        dropout_prob=args.dropout,
-        spurious_prob=args.spurious,
-        quantization_m=args.quantization,
-        obstacle_fraction=args.obstacles,
-    )
+    effects = _effects_from_args(args)
     options = SimulateOptions(
         duration_s=args.duration,
         n_scans=args.scans,
@@ -775,31 +772,14 @@ def _add_simulate(sub: argparse._SubParsersAction[_Parser]) -> None:
         "--unknown", choices=["occupied", "free"], default="occupied", help="how rays treat unknown cells"
     )
     g = p.add_argument_group("sensor effects and unmapped obstacles (all off by default)")
-    g.add_argument("--noise-sigma", type=float, default=0.0, metavar="M", help="Gaussian range noise sigma")
-    g.add_argument(
-        "--noise-rel", type=float, default=0.0, metavar="F", help="range noise sigma proportional to range"
-    )
-    g.add_argument(
-        "--dropout", type=float, default=0.0, metavar="P", help="probability that a beam returns nothing"
-    )
-    g.add_argument(
-        "--spurious", type=float, default=0.0, metavar="P", help="probability of a spurious short return"
-    )
-    g.add_argument(
-        "--quantization", type=float, default=0.0, metavar="M", help="round ranges to multiples of this"
+    _add_effect_options(
+        g, "fraction of scans with random unmapped people and boxes near the robot (as in synth)"
     )
     g.add_argument(
         "--people", type=int, default=0, metavar="N", help="people standing near the route for the whole run"
     )
     g.add_argument(
         "--boxes", type=int, default=0, metavar="N", help="boxes standing near the route for the whole run"
-    )
-    g.add_argument(
-        "--obstacles",
-        type=float,
-        default=0.0,
-        metavar="F",
-        help="fraction of scans with random unmapped people and boxes near the robot (as in synth)",
     )
     p.set_defaults(func=_cmd_simulate)
 
