@@ -105,11 +105,17 @@ class Augmenter:
         r = decode_no_return(ranges_m, self.scanner)
         if self.effects.is_noop():
             return r
-        laser = se2_compose(poses, self.scanner.T_base_laser.as_array())
+        return self._effects_at(r, se2_compose(poses, self.scanner.T_base_laser.as_array()), rng)
+
+    def _effects_at(
+        self, ranges_m: NDArray[np.float32], laser: NDArray[np.float64], rng: np.random.Generator
+    ) -> NDArray[np.float32]:
+        """:func:`mapkit.effects.apply_effects` for scans taken at laser poses ``(n, 3)``: the
+        effects, then the scanner's range limits (``+inf`` outside them)."""
         # apply_effects needs a map only for unmapped obstacles
         m = self.map if self.map is not None else _NO_MAP
         return apply_effects(
-            r,
+            ranges_m,
             laser,
             self.scanner.angles_array(),
             m,
@@ -153,11 +159,7 @@ class Augmenter:
         if self._caster is None:
             self._caster = Raycaster(self.map, unknown=str(opts.get("unknown", "occupied")))  # type: ignore[arg-type]
         raw = self._caster.cast(laser, self.scanner.angles_array(), self.scanner.range_max_m, threads=1)
-        raw = np.where(
-            (raw < self.scanner.range_min_m) | (raw > self.scanner.range_max_m), np.inf, raw
-        ).astype(np.float32)
-        if not self.effects.is_noop():
-            raw = self.apply(raw, poses, rng)
+        raw = self._effects_at(raw, laser, rng)  # with no effects on, only the range limits
         return raw, poses
 
 
