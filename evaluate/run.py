@@ -201,6 +201,7 @@ def evaluate_recording(
         topic=opts.gt_topic,
         gt_frame=opts.gt_frame,
         scan_topic=scans.topic,
+        target_frame=scans.frame_id,  # known: no second look at the first scan
         base_frame=opts.base_frame,
         progress=progress,
     )
