@@ -12,11 +12,11 @@ import time
 from pathlib import Path
 
 from mapkit import __version__
-from mapkit.clean import clean_map
-from mapkit.deskew import measure_tilt, tilt_after_deskew
 from mapkit.fileio import atomic_write_text
-from mapkit.occmap import load_map
-from mapkit.steps import to_trinary
+from mapkit.occupancy.clean import clean_map
+from mapkit.occupancy.deskew import measure_tilt, tilt_after_deskew
+from mapkit.occupancy.occmap import load_map
+from mapkit.occupancy.steps import to_trinary
 
 HERE = Path(__file__).resolve().parent
 SHARED = HERE.parent.parent / "shared" / "data"

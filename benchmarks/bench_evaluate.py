@@ -18,11 +18,11 @@ from pathlib import Path
 from mapkit import __version__
 from mapkit.evaluate.run import evaluate_recording
 from mapkit.fileio import atomic_write_text
-from mapkit.generate import bundled_map_path
-from mapkit.occmap import load_map
-from mapkit.scanner import scanner_preset
-from mapkit.simulate import SimulateOptions, simulate
-from mapkit.synth import SynthOptions, synthesize
+from mapkit.occupancy.generate import bundled_map_path
+from mapkit.occupancy.occmap import load_map
+from mapkit.recordings.simulate import SimulateOptions, simulate
+from mapkit.scans.scanner import scanner_preset
+from mapkit.scans.synth import SynthOptions, synthesize
 from mapkit.threads import choose_threads
 from mapkit.train.loop import TrainConfig, train
 

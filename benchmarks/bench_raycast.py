@@ -24,9 +24,9 @@ import numpy as np
 
 from mapkit import __version__
 from mapkit.fileio import atomic_write_text
-from mapkit.generate import generate_apartment
-from mapkit.occmap import OccupancyMap
-from mapkit.raycast import Raycaster, naive_raycast, reference_raycast
+from mapkit.occupancy.generate import generate_apartment
+from mapkit.occupancy.occmap import OccupancyMap
+from mapkit.scans.raycast import Raycaster, naive_raycast, reference_raycast
 from mapkit.threads import available_cores, choose_threads
 
 HERE = Path(__file__).resolve().parent

@@ -20,10 +20,10 @@ from pathlib import Path
 
 from mapkit import __version__
 from mapkit.fileio import atomic_write_text
-from mapkit.generate import bundled_map_path
-from mapkit.occmap import load_map
-from mapkit.scanner import scanner_preset
-from mapkit.synth import CHUNK_SCANS, SynthOptions, synthesize
+from mapkit.occupancy.generate import bundled_map_path
+from mapkit.occupancy.occmap import load_map
+from mapkit.scans.scanner import scanner_preset
+from mapkit.scans.synth import CHUNK_SCANS, SynthOptions, synthesize
 
 HERE = Path(__file__).resolve().parent
 

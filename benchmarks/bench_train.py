@@ -35,10 +35,10 @@ import torch
 
 from mapkit import __version__
 from mapkit.fileio import atomic_write_text
-from mapkit.generate import bundled_map_path
-from mapkit.occmap import load_map
-from mapkit.scanner import scanner_preset
-from mapkit.synth import SynthOptions, synthesize
+from mapkit.occupancy.generate import bundled_map_path
+from mapkit.occupancy.occmap import load_map
+from mapkit.scans.scanner import scanner_preset
+from mapkit.scans.synth import SynthOptions, synthesize
 from mapkit.threads import choose_threads
 from mapkit.train.export import export_onnx
 from mapkit.train.infer import NetLocalizer
@@ -120,7 +120,7 @@ def throughput(fn: Any, x: Any, seconds: float = 5.0) -> float:
 def inference(ckpt: Path, ds: Path, threads: int) -> dict[str, Any]:
     import onnxruntime as ort
 
-    from mapkit.dataset import open_dataset
+    from mapkit.scans.dataset import open_dataset
 
     d = open_dataset(ds)
     ranges = np.asarray(d.ranges_m[:4096], dtype=np.float32)

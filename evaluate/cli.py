@@ -7,7 +7,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from mapkit.cli import _fmt, _given_or_recorded, _Parser, _say, run
+from mapkit.cli.common import Parser, given_or_recorded, help_formatter, run, say
 from mapkit.errors import UsageError
 
 EXAMPLES = """examples:
@@ -22,7 +22,7 @@ def _cmd(args: argparse.Namespace) -> int:
     from mapkit.evaluate.report import format_summary
     from mapkit.evaluate.run import EvaluateOptions, evaluate_recording
 
-    model = _given_or_recorded(args.model, ("model",), "model", "evaluate BAG --model model.pt")
+    model = given_or_recorded(args.model, ("model",), "model", "evaluate BAG --model model.pt")
     map_path = args.map  # None: the map the model was trained on (recorded in the checkpoint)
     if args.batch_size < 1:
         raise UsageError(f"--batch-size must be >= 1, got {args.batch_size}")
@@ -44,7 +44,7 @@ def _cmd(args: argparse.Namespace) -> int:
     def warn(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
-    _say(f"bag     {args.bag}\nmodel   {model}")
+    say(f"bag     {args.bag}\nmodel   {model}")
     rep = evaluate_recording(
         args.bag,
         model,
@@ -55,12 +55,12 @@ def _cmd(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         warn=warn,
     )
-    _say(format_summary(rep.summary, report_dir=rep.out_dir))
+    say(format_summary(rep.summary, report_dir=rep.out_dir))
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(
+    p = Parser(
         prog="evaluate",
         description="Localize every scan of a recorded bag (ROS 1 .bag, ROS 2 bag directory with SQLite "
         "or MCAP, or a bare .mcap file) with a model from `mapkit train`, compare with the ground truth "
@@ -70,7 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
         "found automatically unless --gt-topic is given. Poses recorded in the source map's frame are "
         "carried into a cleaned map's frame with the transform `mapkit clean` stored.",
         epilog=EXAMPLES,
-        formatter_class=_fmt(),
+        formatter_class=help_formatter(),
     )
     p.add_argument("bag", type=Path, help="the recording (.bag, .mcap, ROS 2 bag directory)")
     p.add_argument(

@@ -1,8 +1,9 @@
 """Ground truth for recorded scans: association by time and the frame of a cleaned map.
 
-Reading the trajectories is :mod:`mapkit.bags`' job (:func:`mapkit.bags.read_ground_truth`
-gives a :class:`~mapkit.bags.Trajectory2D` of the laser's pose ``T_map_laser``); this module
-is numpy only.
+Reading the trajectories is :mod:`mapkit.recordings.bags`' job
+(:func:`mapkit.recordings.bags.read_ground_truth` gives a
+:class:`~mapkit.recordings.bags.Trajectory2D` of the laser's pose ``T_map_laser``); this
+module is numpy only.
 
 Association (:func:`associate`)
 -------------------------------
@@ -30,10 +31,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mapkit.bags import Trajectory2D
 from mapkit.errors import UsageError
 from mapkit.geometry import Pose2D, se2_compose, wrap_angle
-from mapkit.occmap import OccupancyMap
+from mapkit.occupancy.occmap import OccupancyMap
+from mapkit.recordings.bags import Trajectory2D
 
 __all__ = [
     "DEFAULT_MAX_DT_NS",
@@ -170,10 +171,10 @@ def to_clean_frame(poses: ArrayLike, T_clean_source: Pose2D | ArrayLike) -> NDAr
 def ground_truth_in_map(poses: ArrayLike, m: OccupancyMap) -> NDArray[np.float64]:
     """``(..., 3)`` poses recorded in the source map's frame, in the frame of map ``m``.
 
-    ``m``'s ``T_clean_source`` (:func:`mapkit.clean.source_link`) when ``mapkit clean``
+    ``m``'s ``T_clean_source`` (:func:`mapkit.occupancy.clean.source_link`) when ``mapkit clean``
     wrote it, else the poses unchanged (the map is the one the robot ran in).
     """
-    from mapkit.clean import source_link
+    from mapkit.occupancy.clean import source_link
 
     T, _source = source_link(m)
     return to_clean_frame(poses, T)

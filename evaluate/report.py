@@ -52,7 +52,7 @@ from mapkit.evaluate.metrics import (
     worst_indices,
 )
 from mapkit.fileio import atomic_directory, sha256_file
-from mapkit.occmap import OccupancyMap
+from mapkit.occupancy.occmap import OccupancyMap
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -263,7 +263,7 @@ def _sources_dict(sources: ReportSources) -> dict[str, Any]:
     }
     if out["map"] is not None and sources.map_path is not None:
         from mapkit.errors import MapkitError
-        from mapkit.occmap import image_path_of
+        from mapkit.occupancy.occmap import image_path_of
 
         try:
             image = image_path_of(sources.map_path)
@@ -358,7 +358,7 @@ def _map_rgb(m: OccupancyMap, *, muted: bool, px_per_screen_px: float = 1.0) -> 
     """
     import cv2
 
-    from mapkit.render import map_image
+    from mapkit.occupancy.render import map_image
 
     if px_per_screen_px > 1.25:
         k = min(math.ceil(px_per_screen_px), 9)
@@ -1083,7 +1083,7 @@ def write_report(
         results: the per-scan outcome (:class:`mapkit.evaluate.metrics.ScanResults`: stamps,
             ground truth and estimated poses in the map frame, skip reasons, heading mode,
             latency).
-        occ_map: the map the scans were localized in (:func:`mapkit.occmap.load_map`); drawn
+        occ_map: the map the scans were localized in (:func:`mapkit.occupancy.occmap.load_map`); drawn
             in metres with its YAML origin.
         sources: model, map YAML and bag paths, recorded with their sha256 in summary.json;
             none may lie inside ``out_dir`` (:class:`UsageError`).

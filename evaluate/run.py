@@ -3,19 +3,19 @@
 :func:`evaluate_recording` is what ``evaluate BAG --model model.pt --map clean.yaml -o report/``
 runs:
 
-1. **Scans** from the bag (:func:`mapkit.bags.read_scans`), in the scanner's beam order.
+1. **Scans** from the bag (:func:`mapkit.recordings.bags.read_scans`), in the scanner's beam order.
    When their beams differ from the model's, each model beam takes the nearest recorded beam
    by direction in the robot base frame (mount yaw included) if one lies within half a
    recorded beam spacing (:func:`resample_to_model`); a model beam the recording does not
    cover refuses the bag.
-2. **Ground truth** of the laser (:func:`mapkit.bags.read_ground_truth`), associated with
+2. **Ground truth** of the laser (:func:`mapkit.recordings.bags.read_ground_truth`), associated with
    each scan by time (:func:`mapkit.evaluate.groundtruth.associate`: linear position,
    shortest-arc yaw, ``max_dt``), carried into the cleaned map's frame with the
    ``T_clean_source`` that ``mapkit clean`` stored, then from the laser to the robot base with
    the recording's mount (``T_map_base = T_map_laser * T_base_laser^-1``): the frame the model
    was trained in (``poses.npy`` is ``T_map_base``).
 3. **Localizing** the scans that have ground truth, batched, through the
-   :class:`~mapkit.localize.Localizer` interface (the network's preprocessing is the training
+   :class:`~mapkit.localize.interface.Localizer` interface (the network's preprocessing is the training
    code's own). Heading ``gt``: each scan is placed on the ring with the ground-truth yaw (the
    paper's assumption of a heading from another sensor). Latency: every localized scan also
    goes through alone (one scan per call, one thread), for the median and p99; throughput
@@ -41,9 +41,9 @@ from numpy.typing import NDArray
 
 from mapkit.errors import MapkitError, UsageError
 from mapkit.geometry import se2_compose, se2_inverse, wrap_angle
-from mapkit.localize import Localizer
-from mapkit.occmap import OccupancyMap, load_map
-from mapkit.scanner import ScannerModel
+from mapkit.localize.interface import Localizer
+from mapkit.occupancy.occmap import OccupancyMap, load_map
+from mapkit.scans.scanner import ScannerModel
 
 __all__ = ["EvaluateOptions", "EvaluationError", "evaluate_recording", "resample_to_model"]
 
@@ -124,16 +124,16 @@ def evaluate_recording(
     (:class:`mapkit.evaluate.report.Report`: ``out_dir``, ``files``, ``summary``).
 
     ``model`` is a checkpoint path (the pose network, checked against ``map_path``), or any
-    :class:`~mapkit.localize.Localizer` (then ``map_path`` is required and not checked).
+    :class:`~mapkit.localize.interface.Localizer` (then ``map_path`` is required and not checked).
     """
     import torch
 
-    from mapkit.bags import read_ground_truth, read_scans
     from mapkit.evaluate.groundtruth import REASONS, associate, ground_truth_in_map
     from mapkit.evaluate.metrics import ScanResults
     from mapkit.evaluate.report import ReportSources, write_report
     from mapkit.fileio import check_writable
-    from mapkit.synth import grid_sha256
+    from mapkit.recordings.bags import read_ground_truth, read_scans
+    from mapkit.scans.synth import grid_sha256
     from mapkit.threads import choose_threads
     from mapkit.train.infer import NetLocalizer
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from mapkit.occmap import OccupancyMap
+from mapkit.occupancy.occmap import OccupancyMap
 
 
 def to_image_coords(m: OccupancyMap, points_xy: NDArray[np.float64]) -> NDArray[np.float64]:

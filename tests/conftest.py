@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from mapkit.geometry import Pose2D
-from mapkit.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap
+from mapkit.occupancy.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 

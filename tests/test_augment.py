@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 import torch
 
-from mapkit.dataset import open_dataset
-from mapkit.effects import SensorEffects
 from mapkit.errors import DatasetError
 from mapkit.geometry import se2_compose
-from mapkit.occmap import load_map
-from mapkit.raycast import Raycaster
-from mapkit.sampling import clearance_ok, spatial_block_ids
-from mapkit.scanner import ScannerModel
+from mapkit.occupancy.occmap import load_map
+from mapkit.scans.dataset import open_dataset
+from mapkit.scans.effects import SensorEffects
+from mapkit.scans.raycast import Raycaster
+from mapkit.scans.sampling import clearance_ok, spatial_block_ids
+from mapkit.scans.scanner import ScannerModel
 from mapkit.train.augment import Augmenter, decode_no_return
 from mapkit.train.checkpoint import load_checkpoint
 from mapkit.train.loop import TrainConfig, train

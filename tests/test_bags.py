@@ -11,7 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mapkit.bags import (
+from mapkit.errors import MapkitError
+from mapkit.geometry import Pose2D
+from mapkit.recordings.bags import (
     BagError,
     laserscan_topics,
     open_bag,
@@ -19,8 +21,6 @@ from mapkit.bags import (
     read_static_transform,
     scanner_from_bag,
 )
-from mapkit.errors import MapkitError
-from mapkit.geometry import Pose2D
 from tests.bagutil import ScanSpec, StaticTF, write_bag
 from tests.conftest import shared_path
 
@@ -355,7 +355,7 @@ def test_open_bag_accepts_strings(tmp_path: Path) -> None:
 
 def test_importing_bags_loads_neither_rosbags_nor_heavy_packages() -> None:
     code = (
-        "import sys, mapkit.bags\n"
+        "import sys, mapkit.recordings.bags\n"
         "print(','.join(sorted(m for m in sys.modules if m.split('.')[0] in "
         "('torch', 'rosbags', 'matplotlib', 'open3d'))))\n"
     )

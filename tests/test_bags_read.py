@@ -8,7 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mapkit.bags import (
+from mapkit.errors import OutputExistsError, UsageError
+from mapkit.geometry import Pose2D, se2_compose, wrap_angle
+from mapkit.recordings.bags import (
     BagError,
     RecordingFrames,
     Trajectory2D,
@@ -19,9 +21,7 @@ from mapkit.bags import (
     read_tf_trajectory,
     write_recording,
 )
-from mapkit.errors import OutputExistsError, UsageError
-from mapkit.geometry import Pose2D, se2_compose, wrap_angle
-from mapkit.scanner import ScannerModel, scanner_preset
+from mapkit.scans.scanner import ScannerModel, scanner_preset
 from tests.bagutil import SCAN_PERIOD_NS, T0_NS, PoseTopic, ScanSpec, StaticTF, write_bag
 from tests.conftest import shared_path
 

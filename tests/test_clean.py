@@ -8,14 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mapkit.clean import CleanOptions, clean_map, clean_map_file, load_segments, parse_segment
-from mapkit.degrade import slam_like
-from mapkit.deskew import measure_tilt, tilt_after_deskew
 from mapkit.errors import UsageError
-from mapkit.generate import generate_apartment
 from mapkit.geometry import Pose2D, se2_compose
-from mapkit.occmap import OccupancyMap, load_map, save_map
-from mapkit.steps import auto_thresholds, to_trinary
+from mapkit.occupancy.clean import CleanOptions, clean_map, clean_map_file, load_segments, parse_segment
+from mapkit.occupancy.degrade import slam_like
+from mapkit.occupancy.deskew import measure_tilt, tilt_after_deskew
+from mapkit.occupancy.generate import generate_apartment
+from mapkit.occupancy.occmap import OccupancyMap, load_map, save_map
+from mapkit.occupancy.steps import auto_thresholds, to_trinary
 from tests.conftest import SHARED_DATA, shared_path
 
 TILT_DEG = 6.0

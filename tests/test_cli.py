@@ -12,10 +12,10 @@ import pytest
 import yaml
 
 from mapkit.cli import main
-from mapkit.degrade import slam_like
 from mapkit.evaluate.cli import main as evaluate_main
-from mapkit.generate import generate_apartment
-from mapkit.occmap import load_map, save_map
+from mapkit.occupancy.degrade import slam_like
+from mapkit.occupancy.generate import generate_apartment
+from mapkit.occupancy.occmap import load_map, save_map
 from mapkit.workspace import load_workspace
 from tests.conftest import box_map
 

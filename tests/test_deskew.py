@@ -16,7 +16,9 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from mapkit.deskew import (
+from mapkit.errors import UsageError
+from mapkit.geometry import Pose2D
+from mapkit.occupancy.deskew import (
     TiltMeasurement,
     WallAngles,
     crop_to_content,
@@ -26,10 +28,8 @@ from mapkit.deskew import (
     thicken_walls,
     walls_from_occupied,
 )
-from mapkit.errors import UsageError
-from mapkit.geometry import Pose2D
-from mapkit.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap, load_map
-from mapkit.steps import StepReport, to_trinary
+from mapkit.occupancy.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap, load_map
+from mapkit.occupancy.steps import StepReport, to_trinary
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 

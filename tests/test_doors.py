@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from mapkit.denoise import remove_leaks, remove_noise
-from mapkit.doors import Door, close_doorways, close_segments
 from mapkit.errors import UsageError
 from mapkit.geometry import Pose2D
-from mapkit.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap, load_map
-from mapkit.steps import to_trinary
+from mapkit.occupancy.denoise import remove_leaks, remove_noise
+from mapkit.occupancy.doors import Door, close_doorways, close_segments
+from mapkit.occupancy.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap, load_map
+from mapkit.occupancy.steps import to_trinary
 from tests.conftest import cell_value, fill_world_rect, three_room_building
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from mapkit.effects import (
+from mapkit.errors import UsageError
+from mapkit.occupancy.generate import generate_apartment
+from mapkit.scans.effects import (
     PERSON_RADIUS_RANGE_M,
     SensorEffects,
     UnmappedObstacles,
@@ -16,9 +18,7 @@ from mapkit.effects import (
     obstacle_ranges,
     place_obstacles,
 )
-from mapkit.errors import UsageError
-from mapkit.generate import generate_apartment
-from mapkit.sampling import sample_poses
+from mapkit.scans.sampling import sample_poses
 from tests.brute_geometry import brute_clearance_m, to_image_coords
 
 APARTMENT = generate_apartment()

@@ -13,19 +13,19 @@ import pytest
 import torch
 from numpy.typing import ArrayLike, NDArray
 
-from mapkit.bags import read_scans
-from mapkit.clean import CleanOptions, clean_map
-from mapkit.deskew import deskew
 from mapkit.errors import MapkitError, OutputExistsError, UsageError
 from mapkit.evaluate.cli import main as evaluate_main
 from mapkit.evaluate.run import EvaluateOptions, EvaluationError, evaluate_recording, resample_to_model
-from mapkit.generate import generate_apartment
 from mapkit.geometry import Pose2D, se2_compose
-from mapkit.localize import Hypotheses
-from mapkit.occmap import load_map, save_map
-from mapkit.scanner import ScannerModel, scanner_preset
-from mapkit.simulate import SimulateOptions, simulate
-from mapkit.synth import SynthOptions, synthesize
+from mapkit.localize.interface import Hypotheses
+from mapkit.occupancy.clean import CleanOptions, clean_map
+from mapkit.occupancy.deskew import deskew
+from mapkit.occupancy.generate import generate_apartment
+from mapkit.occupancy.occmap import load_map, save_map
+from mapkit.recordings.bags import read_scans
+from mapkit.recordings.simulate import SimulateOptions, simulate
+from mapkit.scans.scanner import ScannerModel, scanner_preset
+from mapkit.scans.synth import SynthOptions, synthesize
 from mapkit.train.infer import NetLocalizer
 from mapkit.train.loop import train
 from tests.bagutil import T0_NS, PoseTopic, ScanSpec, write_bag

@@ -12,8 +12,8 @@ import torch
 
 from mapkit import __version__
 from mapkit.cli import main
-from mapkit.dataset import open_dataset
 from mapkit.errors import OutputExistsError
+from mapkit.scans.dataset import open_dataset
 from mapkit.train.checkpoint import CheckpointError, load_model
 from mapkit.train.export import export_onnx
 from mapkit.train.loop import TrainConfig, train

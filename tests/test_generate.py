@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from numpy.typing import NDArray
 
 from mapkit.errors import OutputExistsError, UsageError
-from mapkit.generate import (
+from mapkit.occupancy.generate import (
     BUNDLED,
     BUNDLED_SIZE_M,
     CORRIDOR_MIN_ROOMS,
@@ -27,7 +27,7 @@ from mapkit.generate import (
     rasterize_layout,
     write_bundled_maps,
 )
-from mapkit.occmap import FREE, OCCUPIED, OccupancyMap, load_map
+from mapkit.occupancy.occmap import FREE, OCCUPIED, OccupancyMap, load_map
 
 
 def n_components(mask: NDArray[np.bool_]) -> int:

@@ -8,9 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mapkit.bags import Trajectory2D, read_ground_truth, read_scans
-from mapkit.clean import CleanOptions, clean_map
-from mapkit.degrade import slam_like
 from mapkit.errors import UsageError
 from mapkit.evaluate.groundtruth import (
     DEFAULT_MAX_DT_NS,
@@ -23,11 +20,14 @@ from mapkit.evaluate.groundtruth import (
     ground_truth_in_map,
     to_clean_frame,
 )
-from mapkit.generate import generate_apartment
 from mapkit.geometry import Pose2D, se2_compose, se2_inverse, wrap_angle
-from mapkit.raycast import Raycaster
-from mapkit.scanner import scanner_preset
-from mapkit.simulate import SimulateOptions, simulate
+from mapkit.occupancy.clean import CleanOptions, clean_map
+from mapkit.occupancy.degrade import slam_like
+from mapkit.occupancy.generate import generate_apartment
+from mapkit.recordings.bags import Trajectory2D, read_ground_truth, read_scans
+from mapkit.recordings.simulate import SimulateOptions, simulate
+from mapkit.scans.raycast import Raycaster
+from mapkit.scans.scanner import scanner_preset
 from tests.conftest import shared_path
 
 T0 = 1_700_000_000_000_000_000  # large stamps: float seconds would lose the nanoseconds

@@ -14,7 +14,7 @@ from PIL import Image
 
 from mapkit.errors import MapFormatError, OutputExistsError
 from mapkit.geometry import Pose2D
-from mapkit.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap, load_map, save_map
+from mapkit.occupancy.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap, load_map, save_map
 from tests.conftest import SHARED_DATA, box_map
 
 STD = {

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from mapkit.generate import generate_apartment
 from mapkit.geometry import Pose2D
-from mapkit.occmap import OccupancyMap
+from mapkit.occupancy.generate import generate_apartment
+from mapkit.occupancy.occmap import OccupancyMap
 from mapkit.train.loop import TrainConfig, train
 from mapkit.train.plots import (
     curves_path,
@@ -121,9 +121,9 @@ def test_worst_indices_picks_exactly_the_top_fraction() -> None:
 
 
 def test_train_writes_both_pictures(tmp_path: Path) -> None:
-    from mapkit.occmap import load_map, save_map
-    from mapkit.scanner import scanner_preset
-    from mapkit.synth import SynthOptions, synthesize
+    from mapkit.occupancy.occmap import load_map, save_map
+    from mapkit.scans.scanner import scanner_preset
+    from mapkit.scans.synth import SynthOptions, synthesize
 
     m = load_map(save_map(generate_apartment(2, size_m=(8.0, 6.0), seed=0), tmp_path / "apt.yaml")[0])
     ds = synthesize(m, scanner_preset("paper"), tmp_path / "ds", SynthOptions(n=300, seed=0), threads=1)

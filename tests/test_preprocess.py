@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from mapkit.geometry import Pose2D
-from mapkit.scanner import ScannerModel, scanner_preset
+from mapkit.scans.scanner import ScannerModel, scanner_preset
 from mapkit.train.preprocess import InputSpec, TargetNorm, preprocess_ranges, preprocess_ranges_torch
 
 torch.set_num_threads(1)

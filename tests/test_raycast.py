@@ -9,11 +9,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import mapkit.raycast as rc_mod
-from mapkit.generate import generate_apartment
+import mapkit.scans.raycast as rc_mod
 from mapkit.geometry import Pose2D, se2_compose
-from mapkit.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap
-from mapkit.raycast import Raycaster, naive_raycast, numba_available, reference_raycast
+from mapkit.occupancy.generate import generate_apartment
+from mapkit.occupancy.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap
+from mapkit.scans.raycast import Raycaster, naive_raycast, numba_available, reference_raycast
 from tests.conftest import box_map
 
 BACKENDS = [
@@ -254,7 +254,7 @@ def test_leaps_never_reach_a_wall(unknown: str) -> None:
 
 @pytest.mark.skipif(not numba_available(), reason="numba is not installed")
 def test_kernel_constants_match_the_module() -> None:
-    from mapkit import _raycast_numba as kernels
+    from mapkit.scans import _raycast_numba as kernels
 
     assert kernels.TIE_EPS == rc_mod.TIE_EPS
     assert kernels.AXIS_EPS == rc_mod.AXIS_EPS

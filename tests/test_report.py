@@ -26,7 +26,7 @@ from mapkit.evaluate.report import (
     write_report,
 )
 from mapkit.geometry import Pose2D, wrap_angle
-from mapkit.occmap import OccupancyMap, save_map
+from mapkit.occupancy.occmap import OccupancyMap, save_map
 from tests.conftest import box_map
 
 N = 40

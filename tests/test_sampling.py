@@ -11,10 +11,10 @@ import pytest
 from numpy.typing import NDArray
 
 from mapkit.errors import UsageError
-from mapkit.generate import apartment_layout, generate_apartment
 from mapkit.geometry import Pose2D
-from mapkit.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap
-from mapkit.sampling import (
+from mapkit.occupancy.generate import apartment_layout, generate_apartment
+from mapkit.occupancy.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap
+from mapkit.scans.sampling import (
     SPLIT_TRAIN,
     SPLIT_VAL,
     cell_clearance_m,

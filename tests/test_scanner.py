@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from mapkit.errors import MapkitError, UsageError
 from mapkit.geometry import Pose2D
-from mapkit.scanner import PRESETS, ScannerModel, preset_names, scanner_preset
+from mapkit.scans.scanner import PRESETS, ScannerModel, preset_names, scanner_preset
 
 DEG = math.pi / 180
 
@@ -317,7 +317,7 @@ def test_round_trip_and_encoding_properties(
 
 def test_scanner_module_is_core() -> None:
     code = (
-        "import sys, mapkit.scanner\n"
+        "import sys, mapkit.scans.scanner\n"
         "print(','.join(sorted(m for m in sys.modules if m.split('.')[0] in "
         "('torch', 'rosbags', 'matplotlib', 'open3d'))))\n"
     )

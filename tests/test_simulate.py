@@ -8,17 +8,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mapkit.bags import read_ground_truth, read_pose_topic, read_scans, read_tf_trajectory
 from mapkit.cli import main
-from mapkit.effects import SensorEffects
 from mapkit.errors import OutputExistsError, UsageError
-from mapkit.generate import bundled_map_path
 from mapkit.geometry import Pose2D, se2_compose, wrap_angle
-from mapkit.occmap import OccupancyMap, load_map
-from mapkit.raycast import Raycaster
-from mapkit.sampling import clearance_ok
-from mapkit.scanner import ScannerModel, scanner_preset
-from mapkit.simulate import DEFAULT_START_NS, SimulateOptions, plan_trajectory, simulate
+from mapkit.occupancy.generate import bundled_map_path
+from mapkit.occupancy.occmap import OccupancyMap, load_map
+from mapkit.recordings.bags import read_ground_truth, read_pose_topic, read_scans, read_tf_trajectory
+from mapkit.recordings.simulate import DEFAULT_START_NS, SimulateOptions, plan_trajectory, simulate
+from mapkit.scans.effects import SensorEffects
+from mapkit.scans.raycast import Raycaster
+from mapkit.scans.sampling import clearance_ok
+from mapkit.scans.scanner import ScannerModel, scanner_preset
 from tests.conftest import box_map, shared_path
 
 # a 270 degree scanner mounted 0.15 m ahead, 0.05 m left, turned 0.2 rad

@@ -8,15 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mapkit import synth as synth_mod
 from mapkit.cli import main
-from mapkit.dataset import open_dataset
 from mapkit.errors import DatasetError, OutputExistsError, UsageError
-from mapkit.generate import bundled_map_path, generate_apartment
-from mapkit.occmap import OccupancyMap, load_map, save_map
-from mapkit.raycast import reference_raycast
-from mapkit.scanner import scanner_preset
-from mapkit.synth import SynthOptions, synthesize
+from mapkit.occupancy.generate import bundled_map_path, generate_apartment
+from mapkit.occupancy.occmap import OccupancyMap, load_map, save_map
+from mapkit.scans import synth as synth_mod
+from mapkit.scans.dataset import open_dataset
+from mapkit.scans.raycast import reference_raycast
+from mapkit.scans.scanner import scanner_preset
+from mapkit.scans.synth import SynthOptions, synthesize
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +68,7 @@ def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path: Path, apartment: 
 
 
 def test_streams_in_chunks(tmp_path: Path, apartment: OccupancyMap, monkeypatch: pytest.MonkeyPatch) -> None:
-    from mapkit.effects import SensorEffects
+    from mapkit.scans.effects import SensorEffects
 
     opts = SynthOptions(n=250, seed=2, effects=SensorEffects(noise_sigma_m=0.01, dropout_prob=0.05))
     scanner = scanner_preset("paper")

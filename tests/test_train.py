@@ -10,12 +10,12 @@ import pytest
 import torch
 
 from mapkit.cli import main
-from mapkit.dataset import open_dataset
 from mapkit.errors import DatasetError
-from mapkit.generate import generate_apartment
-from mapkit.occmap import load_map, save_map
-from mapkit.scanner import scanner_preset
-from mapkit.synth import SynthOptions, synthesize
+from mapkit.occupancy.generate import generate_apartment
+from mapkit.occupancy.occmap import load_map, save_map
+from mapkit.scans.dataset import open_dataset
+from mapkit.scans.scanner import scanner_preset
+from mapkit.scans.synth import SynthOptions, synthesize
 from mapkit.train.checkpoint import CheckpointError, load_checkpoint, load_model
 from mapkit.train.data import PoseBatches
 from mapkit.train.loop import TrainConfig, TrainResult, history_path, last_path, train

@@ -8,10 +8,10 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from mapkit.clean import clean_map
 from mapkit.fileio import atomic_write_bytes
-from mapkit.occmap import load_map
-from mapkit.render import before_after_png
+from mapkit.occupancy.clean import clean_map
+from mapkit.occupancy.occmap import load_map
+from mapkit.occupancy.render import before_after_png
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"

@@ -19,8 +19,8 @@ echo "== 1. generate the bundled 12 x 16 m apartment (the paper's section 4)"
 echo
 echo "== 2. make it look like a GMapping map (tilted 6 deg, speckle, ray fans through windows)"
 "$py" - <<'PY'
-from mapkit.degrade import slam_like
-from mapkit.occmap import load_map, save_map
+from mapkit.occupancy.degrade import slam_like
+from mapkit.occupancy.occmap import load_map, save_map
 m = slam_like(load_map("apartment.yaml"), tilt_deg=6.0, window_fans=3, seed=1)
 print("wrote", *save_map(m, "apartment_slam.yaml", force=True))
 PY

@@ -4,7 +4,7 @@ The simulator is fast (tens of millions of rays per second), so training need no
 same 40,000 scans every epoch:
 
 * **Sensor effects on the fly** (``TrainConfig.augment``): every training batch gets
-  :func:`mapkit.effects.apply_effects` with the given :class:`~mapkit.effects.SensorEffects`
+  :func:`mapkit.scans.effects.apply_effects` with the given :class:`~mapkit.scans.effects.SensorEffects`
   (range noise, dropouts, spurious returns, quantization, unmapped people and boxes) on
   top of the stored scans, drawn anew each epoch. Validation stays on the stored scans.
 * **Fresh poses** (``TrainConfig.fresh_poses``): each epoch samples as many new training
@@ -27,14 +27,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from mapkit.dataset import Dataset
-from mapkit.effects import SensorEffects, apply_effects
 from mapkit.errors import DatasetError
 from mapkit.geometry import se2_compose
-from mapkit.occmap import OccupancyMap, load_map
-from mapkit.raycast import Raycaster
-from mapkit.sampling import sample_poses, spatial_block_ids
-from mapkit.scanner import ScannerModel
+from mapkit.occupancy.occmap import OccupancyMap, load_map
+from mapkit.scans.dataset import Dataset
+from mapkit.scans.effects import SensorEffects, apply_effects
+from mapkit.scans.raycast import Raycaster
+from mapkit.scans.sampling import sample_poses, spatial_block_ids
+from mapkit.scans.scanner import ScannerModel
 
 __all__ = ["Augmenter", "decode_no_return", "load_dataset_map"]
 
@@ -54,7 +54,7 @@ def decode_no_return(ranges_m: NDArray[np.floating[Any]], scanner: ScannerModel)
 
 def load_dataset_map(ds: Dataset) -> OccupancyMap:
     """The map a dataset was made from, checked against the grid checksum in its meta.json."""
-    from mapkit.synth import grid_sha256
+    from mapkit.scans.synth import grid_sha256
 
     info = ds.meta.get("map", {})
     path = info.get("path")
@@ -110,7 +110,7 @@ class Augmenter:
     def _effects_at(
         self, ranges_m: NDArray[np.float32], laser: NDArray[np.float64], rng: np.random.Generator
     ) -> NDArray[np.float32]:
-        """:func:`mapkit.effects.apply_effects` for scans taken at laser poses ``(n, 3)``: the
+        """:func:`mapkit.scans.effects.apply_effects` for scans taken at laser poses ``(n, 3)``: the
         effects, then the scanner's range limits (``+inf`` outside them)."""
         # apply_effects needs a map only for unmapped obstacles
         m = self.map if self.map is not None else _NO_MAP

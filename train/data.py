@@ -17,8 +17,8 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from mapkit.dataset import Dataset
 from mapkit.errors import DatasetError
+from mapkit.scans.dataset import Dataset
 from mapkit.train.preprocess import InputSpec, TargetNorm, preprocess_ranges
 
 __all__ = [

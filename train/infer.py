@@ -1,4 +1,4 @@
-"""The pose network as a :class:`mapkit.localize.Localizer`: batched inference from raw ranges.
+"""The pose network as a :class:`mapkit.localize.interface.Localizer`: batched inference from raw ranges.
 
 Uses the one preprocessing function training uses (:func:`mapkit.train.preprocess.preprocess_ranges`)
 and the checkpoint's target normalization, so a scan goes in as metres and a pose comes out
@@ -20,8 +20,8 @@ import torch
 from numpy.typing import ArrayLike, NDArray
 
 from mapkit.errors import UsageError
-from mapkit.localize import Hypotheses
-from mapkit.scanner import ScannerModel
+from mapkit.localize.interface import Hypotheses
+from mapkit.scans.scanner import ScannerModel
 from mapkit.train.checkpoint import load_model
 from mapkit.train.model import PoseNet
 from mapkit.train.preprocess import InputSpec, TargetNorm, preprocess_ranges

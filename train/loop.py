@@ -35,10 +35,10 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from mapkit.dataset import open_dataset
-from mapkit.effects import SensorEffects
 from mapkit.errors import UsageError
 from mapkit.fileio import atomic_write_text
+from mapkit.scans.dataset import open_dataset
+from mapkit.scans.effects import SensorEffects
 from mapkit.train.augment import Augmenter
 from mapkit.train.checkpoint import load_checkpoint, model_config_from_dict, save_checkpoint
 from mapkit.train.data import PoseBatches, RangeTransform, array_batches, map_extent_xy

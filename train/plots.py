@@ -24,7 +24,7 @@ import torch
 from numpy.typing import ArrayLike, NDArray
 
 from mapkit.fileio import atomic_write_bytes
-from mapkit.occmap import OccupancyMap
+from mapkit.occupancy.occmap import OccupancyMap
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -139,7 +139,7 @@ def worst_predictions_png(
     """
     from matplotlib.figure import Figure
 
-    from mapkit.render import map_image
+    from mapkit.occupancy.render import map_image
 
     gt = np.asarray(gt_xy, dtype=np.float64).reshape(-1, 2)
     pred = np.asarray(pred_xy, dtype=np.float64).reshape(-1, 2)
@@ -221,7 +221,7 @@ def write_training_plots(
     """Write ``<out>.curves.png`` and, when the map can be read, ``<out>.worst.png`` (the
     best checkpoint ``out_path`` on the validation split). Returns the files written."""
     from mapkit.errors import MapkitError
-    from mapkit.occmap import load_map
+    from mapkit.occupancy.occmap import load_map
     from mapkit.train.checkpoint import load_model
 
     out_path = Path(out_path)

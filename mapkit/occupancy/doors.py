@@ -1,6 +1,6 @@
 """Closing doorways: wall segments the user names, and wall gaps found automatically.
 
-Both functions take a trinary map (after :func:`mapkit.steps.to_trinary`) and return
+Both functions take a trinary map (after :func:`mapkit.occupancy.steps.to_trinary`) and return
 ``(new_map, StepReport, doors)``: the map with the doorways drawn as occupied cells (same
 shape, resolution and origin), the report, and one :class:`Door` per segment drawn, with its
 end points in the map frame of the map passed in.
@@ -26,7 +26,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from mapkit.denoise import (
+from mapkit.errors import UsageError
+from mapkit.occupancy.denoise import (
     _C_FREE,
     _C_HOLE,
     _C_UNK,
@@ -36,9 +37,8 @@ from mapkit.denoise import (
     _ring_counts,
     _wall_fraction,
 )
-from mapkit.errors import UsageError
-from mapkit.occmap import FREE, OCCUPIED, OccupancyMap
-from mapkit.steps import StepReport, changed_pixels
+from mapkit.occupancy.occmap import FREE, OCCUPIED, OccupancyMap
+from mapkit.occupancy.steps import StepReport, changed_pixels
 
 __all__ = ["Door", "close_doorways", "close_segments"]
 

@@ -8,9 +8,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mapkit.deskew import estimate_wall_angles
-from mapkit.occmap import OccupancyMap
-from mapkit.steps import to_trinary
+from mapkit.occupancy.deskew import estimate_wall_angles
+from mapkit.occupancy.occmap import OccupancyMap
+from mapkit.occupancy.steps import to_trinary
 
 __all__ = ["MapInfo", "map_info"]
 

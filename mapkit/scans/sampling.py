@@ -63,7 +63,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from mapkit.errors import UsageError
 from mapkit.geometry import wrap_angle
-from mapkit.occmap import OccupancyMap, imread_unchanged
+from mapkit.occupancy.occmap import OccupancyMap, imread_unchanged
 
 __all__ = [
     "SPLIT_TRAIN",

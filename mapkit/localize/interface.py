@@ -20,7 +20,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mapkit.scanner import ScannerModel
+from mapkit.scans.scanner import ScannerModel
 
 __all__ = ["Hypotheses", "Localizer"]
 

@@ -7,9 +7,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mapkit.geometry import se2_compose
-from mapkit.occmap import OccupancyMap
-from mapkit.render import map_image
-from mapkit.scanner import ScannerModel
+from mapkit.occupancy.occmap import OccupancyMap
+from mapkit.occupancy.render import map_image
+from mapkit.scans.scanner import ScannerModel
 
 __all__ = ["dataset_preview_png"]
 

@@ -1,25 +1,25 @@
 """`mapkit clean`: turn a SLAM occupancy map into a clean, axis-aligned map with a frame link.
 
 Before the steps, the source image is read with thresholds chosen for cleaning
-(:func:`mapkit.steps.auto_thresholds`: a flat grey unknown background is never free and
+(:func:`mapkit.occupancy.steps.auto_thresholds`: a flat grey unknown background is never free and
 clearly darker greys are walls, whatever the YAML thresholds say; ``thresholds="yaml"``
 keeps map_server's reading). The pipeline then runs these steps in order, each on by default
 and each switchable and tunable
 through :class:`CleanOptions`; every step is a function of its own module that takes a
-trinary :class:`~mapkit.occmap.OccupancyMap` and returns the new map and a
-:class:`~mapkit.steps.StepReport`:
+trinary :class:`~mapkit.occupancy.occmap.OccupancyMap` and returns the new map and a
+:class:`~mapkit.occupancy.steps.StepReport`:
 
-1. ``denoise`` (:func:`mapkit.denoise.remove_noise`): specks, small holes, salt.
-2. ``close_explicit`` (:func:`mapkit.doors.close_segments`): segments the user names, in the
+1. ``denoise`` (:func:`mapkit.occupancy.denoise.remove_noise`): specks, small holes, salt.
+2. ``close_explicit`` (:func:`mapkit.occupancy.doors.close_segments`): segments the user names, in the
    **source** map frame.
-3. ``deskew`` (:func:`mapkit.deskew.deskew`): rotate so the dominant walls are axis-aligned;
+3. ``deskew`` (:func:`mapkit.occupancy.deskew.deskew`): rotate so the dominant walls are axis-aligned;
    the cleaned frame is linked to the source frame by ``T_clean_source``.
-4. ``close_doorways`` (:func:`mapkit.doors.close_doorways`): wall gaps narrower than
+4. ``close_doorways`` (:func:`mapkit.occupancy.doors.close_doorways`): wall gaps narrower than
    ``door_width_m`` that let scans out of the building.
-5. ``leaks`` (:func:`mapkit.denoise.remove_leaks`): free space outside the building becomes
+5. ``leaks`` (:func:`mapkit.occupancy.denoise.remove_leaks`): free space outside the building becomes
    unknown; only the main free region(s) stay.
-6. ``thicken`` (:func:`mapkit.deskew.thicken_walls`): optional, off by default.
-7. ``crop`` (:func:`mapkit.deskew.crop_to_content`): crop to the content plus a margin.
+6. ``thicken`` (:func:`mapkit.occupancy.deskew.thicken_walls`): optional, off by default.
+7. ``crop`` (:func:`mapkit.occupancy.deskew.crop_to_content`): crop to the content plus a margin.
 
 The cleaned map's YAML keeps the provenance under a ``mapkit:`` key, which other
 map_server readers ignore: the source file and its checksum, ``T_clean_source``
@@ -37,14 +37,21 @@ from pathlib import Path
 from typing import Any
 
 from mapkit import __version__
-from mapkit.denoise import remove_leaks, remove_noise
-from mapkit.deskew import crop_to_content, deskew, thicken_walls
-from mapkit.doors import Door, close_doorways, close_segments
 from mapkit.errors import MapFormatError, OutputExistsError, UsageError
 from mapkit.fileio import atomic_write_bytes, atomic_write_text, check_writable, sha256_file
 from mapkit.geometry import Pose2D
-from mapkit.occmap import OccupancyMap, image_path_of, load_map, save_map
-from mapkit.steps import StepReport, Thresholds, auto_thresholds, changed_pixels, reclassify, to_trinary
+from mapkit.occupancy.denoise import remove_leaks, remove_noise
+from mapkit.occupancy.deskew import crop_to_content, deskew, thicken_walls
+from mapkit.occupancy.doors import Door, close_doorways, close_segments
+from mapkit.occupancy.occmap import OccupancyMap, image_path_of, load_map, save_map
+from mapkit.occupancy.steps import (
+    StepReport,
+    Thresholds,
+    auto_thresholds,
+    changed_pixels,
+    reclassify,
+    to_trinary,
+)
 
 __all__ = [
     "CleanOptions",
@@ -272,7 +279,7 @@ def clean_map_file(
     picture ``<output>_before_after.png`` beside the output. Never writes over the input;
     refuses existing outputs unless ``force``. Nothing is written when cleaning fails.
     """
-    from mapkit.render import before_after_png
+    from mapkit.occupancy.render import before_after_png
 
     src_yaml = Path(input_yaml)
     out_yaml = Path(output_yaml) if output_yaml is not None else default_output_path(src_yaml)

@@ -36,8 +36,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from mapkit.errors import UsageError
-from mapkit.occmap import OccupancyMap
-from mapkit.sampling import clearance_ok
+from mapkit.occupancy.occmap import OccupancyMap
+from mapkit.scans.sampling import clearance_ok
 
 __all__ = [
     "BOX_SIDE_RANGE_M",
@@ -215,7 +215,7 @@ def place_obstacles(
     centre is uniform (by area) in the annulus ``bounding + robot_radius_m < distance <=
     obstacle_radius_m`` around the sensor, so it never overlaps the robot, and it must lie
     in free space with its whole bounding disc clear of occupied and unknown cells (exact
-    test, :func:`mapkit.sampling.clearance_ok`; boxes use their circumscribed disc, which is
+    test, :func:`mapkit.scans.sampling.clearance_ok`; boxes use their circumscribed disc, which is
     conservative). Centres that fail are redrawn, all pending ones at once, up to
     :data:`PLACE_ATTEMPTS` times; an obstacle that never fits is dropped (counted in
     ``unplaced``). Obstacles may overlap each other, and may stand behind a wall from the

@@ -28,7 +28,7 @@ distance exceeds ``range_max_m`` (or the ray never meets a blocking cell) the ra
   cell edge although ``0.6 / 0.05`` is not exactly 12 in floating point.
 
 The map origin ``T_map_grid`` may carry any yaw: poses are carried into the grid frame
-first (:meth:`mapkit.occmap.OccupancyMap.world_to_grid`).
+first (:meth:`mapkit.occupancy.occmap.OccupancyMap.world_to_grid`).
 
 Three implementations
 ---------------------
@@ -53,7 +53,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mapkit.occmap import OccupancyMap
+from mapkit.occupancy.occmap import OccupancyMap
 from mapkit.threads import choose_threads
 
 if TYPE_CHECKING:
@@ -399,7 +399,7 @@ class Raycaster:
         self.backend: Literal["numba", "numpy"] = "numba" if backend == "numba" else "numpy"
         self._kernels: ModuleType | None = None
         if self.backend == "numba":
-            from mapkit import _raycast_numba
+            from mapkit.scans import _raycast_numba
 
             self._kernels = _raycast_numba
         self.map = m

@@ -1,6 +1,6 @@
 """Pixel-level cleaning of trinary occupancy maps: noise, and free space that leaked outside.
 
-Both steps take a trinary map (after :func:`mapkit.steps.to_trinary`: ``-1`` unknown,
+Both steps take a trinary map (after :func:`mapkit.occupancy.steps.to_trinary`: ``-1`` unknown,
 ``0`` free, ``100`` occupied) and return ``(new_map, StepReport)`` with the same shape,
 resolution and origin. Every threshold is given in metres or square metres and converted
 with the map's ``resolution_m``; nothing here is a pixel count.
@@ -26,8 +26,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mapkit.errors import UsageError
-from mapkit.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap
-from mapkit.steps import StepReport, changed_pixels
+from mapkit.occupancy.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap
+from mapkit.occupancy.steps import StepReport, changed_pixels
 
 __all__ = ["remove_leaks", "remove_noise"]
 

@@ -97,7 +97,7 @@ class OccupancyMap:
         occupancy_p: ``(H, W)`` float32 occupancy probability ``p`` the image encodes before
             thresholding (map_server's ``occ``), NaN where transparency forces unknown; set by
             :func:`load_map` for trinary and scale maps, ``None`` otherwise. It lets cleaning
-            re-threshold a map whose YAML thresholds misread it (:func:`mapkit.steps.reclassify`).
+            re-threshold a map whose YAML thresholds misread it (:func:`mapkit.occupancy.steps.reclassify`).
             Any change of the grid (:meth:`with_grid`) drops it.
     """
 

@@ -1,7 +1,7 @@
-"""Compiled kernels of :mod:`mapkit.raycast` (numba); imported only by the numba backend.
+"""Compiled kernels of :mod:`mapkit.scans.raycast` (numba); imported only by the numba backend.
 
 Everything here works in **cell units** in continuous image coordinates ``(u, v)`` (see
-:mod:`mapkit.occmap`): ``u`` along a row, ``v`` down the rows, cell ``(col c, row r)`` is
+:mod:`mapkit.occupancy.occmap`): ``u`` along a row, ``v`` down the rows, cell ``(col c, row r)`` is
 the square ``[c, c+1] x [r, r+1]``. A ray is ``p(t) = (u, v) + t * (dx, dy)`` with a unit
 direction, so ``t`` is the distance travelled in cells. The lookup table ``A`` is the grid
 padded by one cell on every side, flattened row by row (width ``Wp = W + 2``); the cell
@@ -16,7 +16,7 @@ padded by one cell on every side, flattened row by row (width ``Wp = W + 2``); t
   direction without touching a blocking or exit cell (the Euclidean distance from the
   closed square to the nearest such square, less a small safety margin).
 
-:mod:`mapkit.raycast` documents what the range is; the numpy backend there runs the same
+:mod:`mapkit.scans.raycast` documents what the range is; the numpy backend there runs the same
 algorithm in lockstep, step for step, and the tests compare both with an independent
 reference.
 """
@@ -28,7 +28,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-# Copies of mapkit.raycast's constants (tests check they agree). They live here because
+# Copies of mapkit.scans.raycast's constants (tests check they agree). They live here because
 # numba freezes globals into its on-disk cache, which only this file's changes invalidate.
 BLOCK = -1.0
 EXIT = -2.0

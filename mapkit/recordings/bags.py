@@ -29,7 +29,7 @@ What it reads and writes:
   is composed with the fixed ``T_base_laser`` from ``/tf_static``;
 * a simulated run as a bare MCAP file (:func:`write_recording`).
 
-rosbags is imported inside the functions, so ``import mapkit.bags`` stays light.
+rosbags is imported inside the functions, so ``import mapkit.recordings.bags`` stays light.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ from numpy.typing import NDArray
 
 from mapkit.errors import MapkitError, UsageError
 from mapkit.geometry import Pose2D
-from mapkit.scanner import NoReturn, ScannerModel
+from mapkit.scans.scanner import NoReturn, ScannerModel
 
 if TYPE_CHECKING:
     from rosbags.highlevel import AnyReader

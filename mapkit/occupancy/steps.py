@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from mapkit.occmap import (
+from mapkit.occupancy.occmap import (
     DEFAULT_FREE_THRESH,
     DEFAULT_OCCUPIED_THRESH,
     FREE,

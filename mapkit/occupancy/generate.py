@@ -40,7 +40,7 @@ import numpy as np
 
 from mapkit.errors import UsageError
 from mapkit.geometry import Pose2D
-from mapkit.occmap import FREE, OCCUPIED, OccupancyMap
+from mapkit.occupancy.occmap import FREE, OCCUPIED, OccupancyMap
 
 __all__ = [
     "BUNDLED",
@@ -288,7 +288,7 @@ def write_bundled_maps(directory: str | Path, *, force: bool = False) -> list[Pa
     This is how ``maps/`` was made; returns the YAML paths. Refuses to overwrite files
     unless ``force`` (raises :class:`~mapkit.errors.OutputExistsError`).
     """
-    from mapkit.occmap import save_map
+    from mapkit.occupancy.occmap import save_map
 
     out = []
     for name, (rooms, seed) in BUNDLED.items():

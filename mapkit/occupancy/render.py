@@ -12,10 +12,10 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from mapkit.occmap import OccupancyMap
+from mapkit.occupancy.occmap import OccupancyMap
 
 if TYPE_CHECKING:
-    from mapkit.clean import CleanResult
+    from mapkit.occupancy.clean import CleanResult
 
 __all__ = ["before_after_png", "map_image"]
 

@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mapkit.errors import UsageError
-from mapkit.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap
+from mapkit.occupancy.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 
 __all__ = ["slam_like"]
 

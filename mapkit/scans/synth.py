@@ -21,15 +21,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mapkit import __version__
-from mapkit.dataset import FORMAT, FORMAT_VERSION
-from mapkit.effects import SensorEffects, apply_effects
 from mapkit.errors import UsageError
 from mapkit.fileio import atomic_directory, sha256_file
 from mapkit.geometry import se2_compose
-from mapkit.occmap import OccupancyMap, image_path_of
-from mapkit.raycast import Raycaster
-from mapkit.sampling import sample_poses, split_random, split_spatial
-from mapkit.scanner import ScannerModel
+from mapkit.occupancy.occmap import OccupancyMap, image_path_of
+from mapkit.scans.dataset import FORMAT, FORMAT_VERSION
+from mapkit.scans.effects import SensorEffects, apply_effects
+from mapkit.scans.raycast import Raycaster
+from mapkit.scans.sampling import sample_poses, split_random, split_spatial
+from mapkit.scans.scanner import ScannerModel
 
 __all__ = ["CHUNK_SCANS", "SynthOptions", "SynthResult", "grid_sha256", "synthesize"]
 
@@ -106,12 +106,12 @@ def synthesize(
     progress: Callable[[int], None] | None = None,
     preview_scans: int = 6,
 ) -> SynthResult:
-    """Write a dataset for ``scanner`` in map ``m`` to ``out_dir`` (see :mod:`mapkit.dataset`).
+    """Write a dataset for ``scanner`` in map ``m`` to ``out_dir`` (see :mod:`mapkit.scans.dataset`).
 
     ``region`` optionally restricts sampling to ``(H, W)`` allowed cells. ``progress`` is
     called with the number of scans finished after each chunk.
     """
-    from mapkit.preview import dataset_preview_png
+    from mapkit.scans.preview import dataset_preview_png
 
     opts = options or SynthOptions()
     heading = opts.resolved_heading(scanner)

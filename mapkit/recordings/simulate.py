@@ -3,24 +3,24 @@
 :func:`simulate` does it in four steps, all deterministic for the seed:
 
 1. **Route**: the robot's configuration space is the free space with ``clearance_m`` to any
-   occupied or unknown cell (:func:`mapkit.sampling.reachable_free_mask`, 4-connected); it
+   occupied or unknown cell (:func:`mapkit.scans.sampling.reachable_free_mask`, 4-connected); it
    starts on a random cell of the largest region (or at ``start_xy``). From there it picks
    waypoints at a geodesic distance of :data:`WAYPOINT_RANGE_M` (breadth-first search over
    that space), preferring the one whose route leaves most nearly in the direction the
    robot already drives, and joins them by their grid paths.
 2. **Smoothing**: the joined grid path is pulled taut and smooth by an elastic band
    (repeated Laplacian smoothing in which a point that would come closer than the clearance,
-   checked exactly with :func:`mapkit.sampling.clearance_ok`, stays where it was).
+   checked exactly with :func:`mapkit.scans.sampling.clearance_ok`, stays where it was).
 3. **Timing**: the robot drives the route at ``speed_m_s``, slowing down in tight turns so
    that the lateral acceleration stays below ``max_lateral_accel_m_s2``; it is sampled at
    ``rate_hz``. The heading follows the direction of motion, smoothed, so turns are smooth.
    Every sampled position is checked exactly against the clearance.
-4. **Scans**: raycast from ``T_map_base * T_base_laser`` with :class:`mapkit.raycast.Raycaster`
+4. **Scans**: raycast from ``T_map_base * T_base_laser`` with :class:`mapkit.scans.raycast.Raycaster`
    for the scanner model, optional unmapped people and boxes standing in the map for the
    whole run (``people``, ``boxes``: placed in free space near the route, never on it) and the
-   sensor effects of :class:`mapkit.effects.SensorEffects` (noise, dropouts, spurious returns,
+   sensor effects of :class:`mapkit.scans.effects.SensorEffects` (noise, dropouts, spurious returns,
    quantization, and per-scan random obstacles with ``obstacle_fraction``, as ``mapkit synth``
-   applies them), then written by :func:`mapkit.bags.write_recording`: ``/scan``,
+   applies them), then written by :func:`mapkit.recordings.bags.write_recording`: ``/scan``,
    ``/ground_truth`` (the base pose in the map frame), ``/tf`` and ``/tf_static``.
 """
 
@@ -38,7 +38,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mapkit import __version__
-from mapkit.effects import (
+from mapkit.errors import UsageError
+from mapkit.geometry import se2_compose, wrap_angle
+from mapkit.occupancy.occmap import OccupancyMap
+from mapkit.scans.effects import (
     BOX_SIDE_RANGE_M,
     PERSON_RADIUS_RANGE_M,
     SensorEffects,
@@ -46,11 +49,8 @@ from mapkit.effects import (
     apply_effects,
     obstacle_ranges,
 )
-from mapkit.errors import UsageError
-from mapkit.geometry import se2_compose, wrap_angle
-from mapkit.occmap import OccupancyMap
-from mapkit.sampling import clearance_ok, reachable_free_mask
-from mapkit.scanner import ScannerModel
+from mapkit.scans.sampling import clearance_ok, reachable_free_mask
+from mapkit.scans.scanner import ScannerModel
 
 __all__ = ["PlannedTrajectory", "SimulateOptions", "SimulateResult", "plan_trajectory", "simulate"]
 
@@ -520,14 +520,14 @@ def simulate(
     """Drive through ``m`` and record a bare MCAP file at ``out_path`` (see the module docstring).
 
     The beams are the scanner's as a LaserScan stores them
-    (:func:`mapkit.bags.laserscan_geometry`), so the model read back from the file casts
+    (:func:`mapkit.recordings.bags.laserscan_geometry`), so the model read back from the file casts
     the same rays. ``progress(stage, done, total)`` is called with stage ``"raycast"`` and
     ``"write"`` as scans are done. The output is refused when it exists and ``force`` is
     not set (checked before any work).
     """
-    from mapkit.bags import RecordingFrames, laserscan_geometry, write_recording
     from mapkit.fileio import check_writable
-    from mapkit.raycast import Raycaster
+    from mapkit.recordings.bags import RecordingFrames, laserscan_geometry, write_recording
+    from mapkit.scans.raycast import Raycaster
 
     opts = options or SimulateOptions()
     out = Path(out_path)
@@ -593,7 +593,7 @@ def simulate(
     }
     write_recording(
         out,
-        custom_data={"mapkit.simulate": json.dumps(about, sort_keys=True)},
+        custom_data={"mapkit.recordings.simulate": json.dumps(about, sort_keys=True)},
         stamp_ns=traj.stamp_ns,
         ranges_m=ranges,
         T_map_base=traj.T_map_base,

@@ -44,7 +44,7 @@ from numpy.typing import NDArray
 
 from mapkit.errors import UsageError
 from mapkit.geometry import Pose2D
-from mapkit.occmap import (
+from mapkit.occupancy.occmap import (
     DEFAULT_FREE_THRESH,
     DEFAULT_OCCUPIED_THRESH,
     FREE,
@@ -52,7 +52,7 @@ from mapkit.occmap import (
     UNKNOWN,
     OccupancyMap,
 )
-from mapkit.steps import StepReport
+from mapkit.occupancy.steps import StepReport
 
 __all__ = [
     "FamilyTilt",

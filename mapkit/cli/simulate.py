@@ -1,0 +1,198 @@
+"""``mapkit simulate``: a recorded drive with ground truth, without a robot."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING, NoReturn
+
+from mapkit.cli.common import (
+    Parser,
+    add_effect_options,
+    effects_from_args,
+    help_formatter,
+    say,
+    scanner_from_args,
+)
+from mapkit.errors import UsageError
+
+if TYPE_CHECKING:
+    pass
+
+__all__ = ["add_parser"]
+
+def parse_xy(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.replace(" ", "").split(","))
+    except ValueError:
+        raise UsageError(f"--start expects X,Y in metres (map frame), e.g. 2.5,3.0, got {text!r}") from None
+    return x, y
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from mapkit.fileio import check_writable
+    from mapkit.occupancy.generate import bundled_map_path
+    from mapkit.occupancy.occmap import load_map
+    from mapkit.recordings.simulate import SimulateOptions, simulate
+    from mapkit.workspace import load_workspace
+
+    out: Path = args.output
+    if out.suffix != ".mcap":
+        raise UsageError(f"{out}: the recording is a bare MCAP file; name it *.mcap")
+    check_writable(out, force=args.force)
+    map_path = args.map
+    if map_path is None:
+        ws = load_workspace()
+        map_path = ws.clean_map or bundled_map_path("apartment")
+    scanner = scanner_from_args(args)
+    effects = effects_from_args(args)
+    options = SimulateOptions(
+        duration_s=args.duration,
+        n_scans=args.scans,
+        rate_hz=args.rate,
+        speed_m_s=args.speed,
+        clearance_m=args.clearance,
+        unknown=args.unknown,
+        start_xy=parse_xy(args.start) if args.start is not None else None,
+        people=args.people,
+        boxes=args.boxes,
+        effects=effects,
+        seed=args.seed,
+    )
+    m = load_map(map_path)
+    say(f"map     {map_path}")
+    say(
+        f"scanner {scanner.name}: {scanner.beam_count} beams over {math.degrees(scanner.fov_rad):.1f} deg, "
+        f"{scanner.range_min_m:g}-{scanner.range_max_m:g} m"
+    )
+    say(
+        f"drive   {options.n} scans at {options.rate_hz:g} Hz ({options.n / options.rate_hz:.1f} s), "
+        f"{options.speed_m_s:g} m/s, clearance {options.clearance_m:g} m, seed {options.seed} -> {out}"
+    )
+    bars: dict[str, tqdm[NoReturn]] = {}
+
+    def progress(stage: str, done: int, total: int) -> None:
+        bar = bars.get(stage)
+        if bar is None:
+            for other in bars.values():
+                other.close()
+            bar = bars[stage] = tqdm(total=total, unit="scan", desc=stage, disable=args.quiet, leave=False)
+        bar.update(done - bar.n)
+
+    try:
+        res = simulate(m, scanner, out, options, force=args.force, threads=args.threads, progress=progress)
+    finally:
+        for bar in bars.values():
+            bar.close()
+    say(
+        f"drove   {res.length_m:.1f} m in {res.duration_s:.1f} s"
+        + (
+            f", {res.obstacles_placed} unmapped obstacles standing"
+            + (f" ({res.obstacles_unplaced} found no room)" if res.obstacles_unplaced else "")
+            if options.people or options.boxes
+            else ""
+        )
+    )
+    say(
+        f"wrote   {res.path} (/scan {res.n} x {res.beams}, /ground_truth, /tf, /tf_static) in {res.seconds:.1f} s"
+    )
+    return 0
+
+
+def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
+    p = sub.add_parser(
+        "simulate",
+        help="drive a simulated robot through a map and record a bag (.mcap)",
+        description="Drive a smooth random route through the free space of a map (never closer than "
+        "--clearance to a wall), raycast a LaserScan at a fixed rate for your LiDAR, and record the run as "
+        "one bare MCAP file (ROS 2): /scan (sensor_msgs/LaserScan), /ground_truth (geometry_msgs/PoseStamped, "
+        "the base pose in the map frame), /tf (map -> base_link) and /tf_static (base_link -> laser, the "
+        "scanner's mount). The same map, options and seed give the same recording. See docs/simulate.md.",
+        epilog="examples:\n"
+        "  mapkit simulate -o run.mcap                       # the map in mapkit.yaml (else the bundled apartment), 60 s\n"
+        "  mapkit simulate --map clean.yaml --scanner-from real.mcap --duration 300 -o run.mcap\n"
+        "  mapkit simulate --map clean.yaml --scanner hokuyo-utm-30lx --noise-sigma 0.01 --people 5 --boxes 3 -o busy.mcap\n"
+        "  mapkit simulate --scans 200 --rate 5 --speed 0.3 --clearance 0.4 --seed 7 -o short.mcap --force",
+        formatter_class=help_formatter(),
+    )
+    p.add_argument(
+        "--map",
+        type=Path,
+        help="map YAML (default: the cleaned map in mapkit.yaml, else the bundled apartment)",
+    )
+    p.add_argument(
+        "-o", "--output", type=Path, default=Path("run.mcap"), help="output .mcap file (default %(default)s)"
+    )
+    p.add_argument("--force", action="store_true", help="overwrite an existing output")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
+    p.add_argument("--threads", type=int, help="raycasting threads (default: the idle cores)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    g = p.add_argument_group("scanner")
+    src = g.add_mutually_exclusive_group()
+    src.add_argument(
+        "--scanner",
+        default="paper",
+        metavar="PRESET",
+        help="a preset: paper, lds-01, rplidar-a1, rplidar-a2, hokuyo-utm-30lx, sick-lms200, sick-lms291 "
+        "(default %(default)s)",
+    )
+    src.add_argument(
+        "--scanner-from",
+        type=Path,
+        metavar="BAG",
+        help="the model (and mount) of the first sensor_msgs/LaserScan in a recorded bag (.bag, .mcap, ROS 2 dir)",
+    )
+    g.add_argument("--scan-topic", help="LaserScan topic for --scanner-from (default: the only one)")
+    g.add_argument("--beams", type=int, help="override the beam count")
+    g.add_argument(
+        "--fov-deg", type=float, help="override the field of view (degrees, centred on the heading)"
+    )
+    g.add_argument("--range-min", type=float, metavar="M", help="override the minimum range")
+    g.add_argument("--range-max", type=float, metavar="M", help="override the maximum range")
+    g = p.add_argument_group("the drive")
+    when = g.add_mutually_exclusive_group()
+    when.add_argument(
+        "--duration",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="length of the recording (default %(default)s s)",
+    )
+    when.add_argument("--scans", type=int, metavar="N", help="number of scans (instead of --duration)")
+    g.add_argument(
+        "--rate", type=float, default=10.0, metavar="HZ", help="scan rate (default %(default)s Hz)"
+    )
+    g.add_argument(
+        "--speed", type=float, default=0.5, metavar="M_S", help="driving speed (default %(default)s m/s)"
+    )
+    g.add_argument(
+        "--clearance",
+        type=float,
+        default=0.3,
+        metavar="M",
+        help="the robot never comes closer to a wall or unknown cell (default %(default)s m)",
+    )
+    g.add_argument(
+        "--start",
+        metavar="X,Y",
+        help="start here (map frame, metres; default: a random spot of the largest free region)",
+    )
+    g.add_argument(
+        "--unknown", choices=["occupied", "free"], default="occupied", help="how rays treat unknown cells"
+    )
+    g = p.add_argument_group("sensor effects and unmapped obstacles (all off by default)")
+    add_effect_options(
+        g, "fraction of scans with random unmapped people and boxes near the robot (as in synth)"
+    )
+    g.add_argument(
+        "--people", type=int, default=0, metavar="N", help="people standing near the route for the whole run"
+    )
+    g.add_argument(
+        "--boxes", type=int, default=0, metavar="N", help="boxes standing near the route for the whole run"
+    )
+    p.set_defaults(func=_cmd_simulate)
+
+

@@ -1,0 +1,185 @@
+"""``mapkit train``: train the pose network on a dataset."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from mapkit.cli import common
+from mapkit.cli.common import (
+    Parser,
+    given_or_recorded,
+    help_formatter,
+)
+from mapkit.errors import UsageError
+
+if TYPE_CHECKING:
+    from mapkit.scans.effects import SensorEffects
+
+__all__ = ["add_parser"]
+
+def int_tuple(option: str, text: str | None) -> tuple[int, ...] | None:
+    """``"16,32,64"`` -> ``(16, 32, 64)``; a clear error for anything else."""
+    if text is None:
+        return None
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"{option} must be whole numbers separated by commas, got {text!r}") from None
+    if not values or min(values) < 1:
+        raise UsageError(f"{option} must be positive whole numbers, got {text!r}")
+    return values
+
+
+def _train_effects(args: argparse.Namespace) -> SensorEffects | None:
+    """The on-the-fly sensor effects of ``mapkit train`` (None: the preset's, i.e. none)."""
+    from mapkit.scans.effects import SensorEffects
+
+    given = {
+        "noise_sigma_m": args.aug_noise_sigma,
+        "dropout_prob": args.aug_dropout,
+        "spurious_prob": args.aug_spurious,
+        "obstacle_fraction": args.aug_obstacles,
+    }
+    given = {k: v for k, v in given.items() if v is not None}
+    return SensorEffects(**given) if given else None
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from mapkit.threads import choose_threads
+    from mapkit.train.loop import UNLIMITED_EPOCHS, TrainConfig, last_path, train
+    from mapkit.workspace import record
+
+    dataset = given_or_recorded(args.dataset, ("dataset",), "dataset", "mapkit train DATASET -o model.pt")
+    out: Path = args.output
+    if args.resume and args.force:
+        raise UsageError("--resume and --force do not go together (--force starts over)")
+    if args.resume:
+        if not last_path(out).exists():
+            raise UsageError(f"--resume: {last_path(out)} does not exist (nothing to resume)")
+    elif (out.exists() or last_path(out).exists()) and not args.force:
+        raise UsageError(f"{out}: already exists (use --force to overwrite or --resume to continue)")
+    if args.threads is not None and args.threads < 1:
+        raise UsageError(f"--threads must be >= 1, got {args.threads}")
+    config = TrainConfig.preset_config(
+        args.preset,
+        epochs=args.epochs,
+        time_budget_min=args.time_budget_min,
+        split=args.split,
+        seed=args.seed,
+        device=args.device,
+        threads=choose_threads(args.threads),
+        batch_size=args.batch_size,
+        lr=args.lr,
+        precision=args.precision,
+        arch=args.arch,
+        filters=int_tuple("--filters", args.filters),
+        blocks_per_stage=args.blocks_per_stage,
+        fresh_poses=True if args.fresh_poses else None,
+        augment=_train_effects(args),
+    )
+    if args.resume:  # the saved config wins; epochs, budget, device and threads may change
+        from mapkit.train.checkpoint import load_checkpoint
+        from mapkit.train.loop import resolve_config
+
+        config = resolve_config(config, load_checkpoint(last_path(out)))
+    rank0 = int(os.environ.get("RANK", "0")) == 0  # under torchrun only rank 0 talks
+    say = common.say if rank0 else (lambda _msg: None)
+    say(f"dataset {dataset}")
+    say(
+        f"preset  {config.preset}: "
+        + ("epochs until the budget" if config.epochs == UNLIMITED_EPOCHS else f"{config.epochs} epochs")
+        + (f", budget {config.time_budget_min:g} min" if config.time_budget_min else "")
+        + f", batch {config.batch_size}, {config.optimizer} lr {config.lr:g}, split {config.split}, "
+        f"seed {config.seed}, {config.threads} threads"
+        + (f", resuming from {last_path(out)}" if args.resume else "")
+    )
+    if config.fresh_poses or not config.augment.is_noop():
+        default = type(config.augment)().as_dict()
+        fx = {k: v for k, v in config.augment.as_dict().items() if v != default[k]}
+        say(
+            f"data    {'fresh poses every epoch' if config.fresh_poses else 'stored scans'}; effects {fx or 'none'}"
+        )
+    res = train(dataset, out, config, resume=args.resume, progress=not args.quiet and rank0)
+    f = res.final
+    say(
+        f"trained {res.epochs} epochs ({res.stopped}) in {res.seconds:.1f} s, {res.samples_per_s:.0f} samples/s; "
+        f"best val mean {res.best_val_m * 100:.2f} cm; last: mean {f.get('val_mean_m', math.nan) * 100:.2f} cm, "
+        f"median {f.get('val_median_m', math.nan) * 100:.2f}, p90 {f.get('val_p90_m', math.nan) * 100:.2f}, "
+        f"p99 {f.get('val_p99_m', math.nan) * 100:.2f} cm"
+    )
+    say(f"wrote   {res.best_path} (best), {res.last_path} (last), {res.history_path}")
+    if rank0:
+        ws = record(model=res.best_path)
+        say(f"recorded model in {ws.path}")
+    return 0
+
+
+def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train the pose network on a synth dataset",
+        description="Train the pose network (the paper's residual 1D CNN) on a `mapkit synth` dataset. "
+        "Writes the best checkpoint to -o, the latest to its .last.pt sibling (what --resume continues) "
+        "and the per-epoch history to its .history.json sibling, every epoch and atomically. Validation "
+        "reports mean, median, p90 and p99 position error in metres. Heading known (the paper's setting).",
+        epilog="examples:\n"
+        "  mapkit train -o model.pt                          # the dataset in mapkit.yaml, fast preset\n"
+        "  mapkit train data/apartment -o model.pt --time-budget-min 15\n"
+        "  mapkit train data/apartment -o paper.pt --preset paper --device cuda\n"
+        "  mapkit train data/apartment -o model.pt --resume  # continue a killed run\n"
+        "  mapkit train data/office -o robust.pt --fresh-poses --aug-noise-sigma 0.02 --aug-obstacles 0.3\n"
+        "  torchrun --nproc_per_node 2 -m mapkit.train data/apartment -o model.pt  # DDP, 2 processes",
+        formatter_class=help_formatter(),
+    )
+    p.add_argument(
+        "dataset", nargs="?", type=Path, help="dataset directory (default: the one in mapkit.yaml)"
+    )
+    p.add_argument(
+        "-o", "--output", type=Path, default=Path("model.pt"), help="checkpoint (default %(default)s)"
+    )
+    p.add_argument(
+        "--preset",
+        choices=["fast", "paper"],
+        default="fast",
+        help="fast: AdamW, batch 128, one-cycle, a smaller network (default); paper: the paper's recipe "
+        "(Adam lr 1e-3, batch 50, MSE, 500 epochs)",
+    )
+    p.add_argument("--epochs", type=int, help="number of epochs (default: the preset's)")
+    p.add_argument("--time-budget-min", type=float, metavar="M", help="stop after M minutes of training")
+    p.add_argument("--split", choices=["random", "spatial"], default="random", help="validation split")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto", help="default %(default)s")
+    p.add_argument("--threads", type=int, help="torch CPU threads (default: the idle cores)")
+    p.add_argument("--batch-size", type=int, metavar="N", help="global batch size (default: the preset's)")
+    p.add_argument("--lr", type=float, metavar="LR", help="(peak) learning rate (default: the preset's)")
+    p.add_argument(
+        "--precision",
+        choices=["auto", "fp32", "bf16"],
+        help="bf16 autocast; auto: on CUDA and on CPUs with native bf16 (default: the preset's)",
+    )
+    aug = p.add_argument_group("data beyond the stored scans (all off by default; docs/training.md)")
+    aug.add_argument(
+        "--fresh-poses",
+        action="store_true",
+        help="new training poses every epoch, raycast in the dataset's map",
+    )
+    aug.add_argument("--aug-noise-sigma", type=float, metavar="M", help="Gaussian range noise on every batch")
+    aug.add_argument("--aug-dropout", type=float, metavar="P", help="probability that a beam returns nothing")
+    aug.add_argument("--aug-spurious", type=float, metavar="P", help="probability of a spurious short return")
+    aug.add_argument(
+        "--aug-obstacles", type=float, metavar="F", help="fraction of scans with unmapped people and boxes"
+    )
+    net = p.add_argument_group("network (default: the preset's)")
+    net.add_argument("--arch", choices=["resnet", "shallow"], help="the paper's resnet or its shallow model")
+    net.add_argument("--filters", metavar="W,W,W", help="stage widths, e.g. 16,32,64 (shallow: one width)")
+    net.add_argument("--blocks-per-stage", type=int, metavar="N", help="resnet blocks per stage (paper: 3)")
+    p.add_argument("--resume", action="store_true", help="continue from the .last.pt checkpoint")
+    p.add_argument("--force", action="store_true", help="overwrite an existing checkpoint")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_train)
+
+
