@@ -36,6 +36,7 @@ CORE = [
     "mapkit.localize.interface",
     "mapkit.recordings.simulate",
     "mapkit.occupancy.degrade",
+    "mapkit.warmup",
     "mapkit.evaluate.groundtruth",
     "mapkit.evaluate.metrics",
 ]

@@ -39,4 +39,7 @@ pip_install() {
 echo "install: installing torch==2.13.0 and mapkit with its dependencies into $VENV"
 pip_install "torch==2.13.0"
 pip_install -e ".[dev]"
+# compile the numba kernels now (into __pycache__), so the first real command pays nothing
+echo "install: compiling the numba kernels (once per install)"
+"$VENV/bin/python" -m mapkit.warmup
 "$VENV/bin/python" -c "import open3d" 2>/dev/null || echo "install: warning: open3d does not import (is libusb-1.0-0 installed?)" >&2

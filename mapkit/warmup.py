@@ -1,0 +1,62 @@
+"""Compile every numba kernel once, ahead of time, so the first real command pays nothing.
+
+numba compiles a kernel on its first call and, with ``cache=True``, keeps the machine code
+in ``__pycache__`` beside the source for every later process. On a fresh install that first
+call happened inside the user's first command: measured on the 2-core development machine,
+the first ``mapkit synth --n 50000`` took 12–15 s, the next ones 2.8 s. ``tools/install.sh``
+runs ``python -m mapkit.warmup`` right after ``pip install``, which calls each compiled path
+through its public API on a tiny map, with the same argument types the commands use (numba
+caches one machine-code version per type signature), so the install fills the cache.
+
+Run it by hand after changing a kernel's source (the cache is keyed on the file) or when
+the package was installed somewhere the cache cannot be written (numba then falls back to
+``NUMBA_CACHE_DIR``).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+__all__ = ["warm_up"]
+
+
+def _raycaster() -> None:
+    from mapkit.occupancy.occmap import FREE, OCCUPIED, OccupancyMap
+    from mapkit.scans.raycast import Raycaster, numba_available
+
+    if not numba_available():
+        return
+    grid = np.full((12, 16), FREE, dtype=np.int8)
+    grid[0, :] = grid[-1, :] = grid[:, 0] = grid[:, -1] = OCCUPIED
+    m = OccupancyMap(grid=grid, resolution_m=0.1)
+    poses = np.array([[0.8, 0.6, 0.3], [1.0, 0.5, -2.0]])
+    angles = np.linspace(-np.pi, np.pi, 8, endpoint=False)
+    for unknown in ("occupied", "free"):
+        caster = Raycaster(m, unknown=unknown, backend="numba")
+        caster.cast(poses, angles, 5.0, threads=1)
+        caster.cast(poses, angles, float("inf"), threads=1)
+
+
+#: What ``warm_up`` compiles, by name: each entry calls its kernels through the public API.
+STAGES: dict[str, Callable[[], None]] = {"raycast": _raycaster}
+
+
+def warm_up(*, verbose: bool = False) -> dict[str, float]:
+    """Compile (or load from the cache) every kernel; returns seconds per stage."""
+    seconds: dict[str, float] = {}
+    for name, stage in STAGES.items():
+        t0 = time.perf_counter()
+        stage()
+        seconds[name] = time.perf_counter() - t0
+        if verbose:
+            print(f"warmup: {name} compiled in {seconds[name]:.1f} s", flush=True)
+    return seconds
+
+
+if __name__ == "__main__":
+    warm_up(verbose=True)
+    sys.exit(0)
