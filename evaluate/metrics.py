@@ -52,7 +52,6 @@ __all__ = [
     "position_errors_m",
     "success_rates",
     "summarize",
-    "worst_indices",
 ]
 
 #: Success thresholds for the position error (metres).
@@ -91,24 +90,6 @@ def heading_errors_deg(gt_yaw_rad: ArrayLike, est_yaw_rad: ArrayLike) -> FloatAr
     if gt.shape != est.shape:
         raise ValueError(f"gt_yaw_rad {gt.shape} and est_yaw_rad {est.shape} differ in shape")
     return np.degrees(wrap_angle(est - gt))
-
-
-def worst_indices(errors: ArrayLike, fraction: float = 0.1) -> NDArray[np.int64]:
-    """Indices of the ``ceil(fraction * K)`` largest finite errors, largest first.
-
-    ``errors`` is ``(N,)``; NaN entries are ignored and ``K`` is the number of finite ones.
-    Ties keep the lower index first. ``fraction`` is in ``(0, 1]``.
-    """
-    if not 0 < fraction <= 1:
-        raise ValueError(f"fraction must be in (0, 1], got {fraction}")
-    e = np.asarray(errors, dtype=np.float64).reshape(-1)
-    idx = np.flatnonzero(np.isfinite(e))
-    if idx.size == 0:
-        return np.zeros(0, dtype=np.int64)
-    # round first: 0.1 * 30 is 3.0000000000000004 in floating point, which is 3 samples
-    k = min(idx.size, max(1, math.ceil(round(fraction * idx.size, 9))))
-    order = np.argsort(-e[idx], kind="stable")[:k]
-    return idx[order].astype(np.int64)
 
 
 # --------------------------------------------------------------------------- statistics

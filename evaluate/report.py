@@ -22,8 +22,9 @@ are seconds written from the integer nanoseconds (no float rounding), ``z = 0`` 
 as a quaternion about ``z``. When the heading came from ground truth (heading mode
 ``"gt"``) the estimated trajectory carries the ground-truth yaw.
 
-matplotlib is imported only inside the picture functions, with the Agg canvas (no display,
-no global backend switch). :func:`format_summary` gives the few lines a command prints.
+This module writes the text files and the page; the pictures are drawn by
+:mod:`mapkit.evaluate.figures`, which imports matplotlib only inside the functions that
+draw. :func:`format_summary` gives the few lines a command prints.
 """
 
 from __future__ import annotations
@@ -31,52 +32,45 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import html
-import io
-import itertools
 import json
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from mapkit.errors import UsageError
+from mapkit.evaluate.figures import (
+    error_cdf_png,
+    error_heatmap_png,
+    error_over_time_png,
+    map_trajectory_png,
+    worst_estimates_png,
+)
 from mapkit.evaluate.metrics import (
     EvaluationSummary,
     ScanResults,
     SuccessRate,
     summarize,
-    worst_indices,
 )
 from mapkit.fileio import atomic_directory, sha256_file
 from mapkit.occupancy.occmap import OccupancyMap
-
-if TYPE_CHECKING:
-    from matplotlib.axes import Axes
-    from matplotlib.figure import Figure
 
 __all__ = [
     "CSV_COLUMNS",
     "PICTURES",
     "Report",
     "ReportSources",
-    "binned_mean",
-    "error_cdf_png",
-    "error_heatmap_png",
-    "error_over_time_png",
     "errors_csv_text",
     "format_summary",
-    "heatmap_cell_m",
     "index_html",
-    "map_trajectory_png",
     "sha256_path",
     "stamp_ns_to_tum",
     "summary_dict",
     "tum_text",
-    "worst_estimates_png",
     "write_report",
 ]
 
@@ -99,11 +93,6 @@ CSV_COLUMNS: tuple[str, ...] = (
     "heading_error_deg",
     "skip_reason",
 )
-
-WORST_FRACTION = 0.1
-_DPI = 120
-_GT_COLOR = "#1f77b4"
-_SKIP_COLORS = ("#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf")
 
 
 # =========================================================================== inputs and result
@@ -336,538 +325,6 @@ def format_summary(summary: EvaluationSummary, *, report_dir: Path | None = None
     if report_dir is not None:
         lines.append(f"report: {Path(report_dir) / INDEX_HTML}")
     return "\n".join(lines)
-
-
-# =========================================================================== pictures
-
-
-def _png(fig: Figure) -> bytes:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-
-    FigureCanvasAgg(fig)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=_DPI, bbox_inches="tight", pad_inches=0.15)
-    return buf.getvalue()
-
-
-def _map_rgb(m: OccupancyMap, *, muted: bool, px_per_screen_px: float = 1.0) -> NDArray[np.uint8]:
-    """``(H, W, 3)`` RGB map picture; ``muted`` fades it so overlays stand out.
-
-    When the map is drawn smaller than one cell per screen pixel (``px_per_screen_px > 1``),
-    walls are thickened so that thin ones stay visible after downsampling.
-    """
-    import cv2
-
-    from mapkit.occupancy.render import map_image
-
-    if px_per_screen_px > 1.25:
-        k = min(math.ceil(px_per_screen_px), 9)
-        thick = cv2.dilate(m.occupied_mask.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
-        m = m.with_grid(np.where(thick, np.int8(100), m.grid), mode="trinary")
-    rgb = map_image(m)[..., ::-1].astype(np.float64)
-    if muted:
-        rgb = 255.0 - (255.0 - rgb) * 0.4
-    return np.ascontiguousarray(rgb.round().astype(np.uint8))
-
-
-def _view_box(m: OccupancyMap, focus_xy: NDArray[np.float64]) -> tuple[float, float, float, float]:
-    """``(x0, x1, y0, y1)`` in metres: the known part of the map and the focus points, with a margin."""
-    known = ~m.unknown_mask
-    if known.any():
-        rows = np.flatnonzero(known.any(axis=1))
-        cols = np.flatnonzero(known.any(axis=0))
-        u0, u1, v0, v1 = float(cols[0]), float(cols[-1] + 1), float(rows[0]), float(rows[-1] + 1)
-    else:
-        u0, u1, v0, v1 = 0.0, float(m.width_px), 0.0, float(m.height_px)
-    corners = m.grid_to_world([[u0, v0], [u1, v0], [u0, v1], [u1, v1]])
-    pts = focus_xy.reshape(-1, 2)
-    pts = np.concatenate([corners, pts[np.isfinite(pts).all(axis=1)]])
-    lo, hi = pts.min(axis=0), pts.max(axis=0)
-    margin = max(0.5, 0.03 * float((hi - lo).max()))
-    return float(lo[0] - margin), float(hi[0] + margin), float(lo[1] - margin), float(hi[1] + margin)
-
-
-def _map_figure(
-    m: OccupancyMap, focus_xy: NDArray[np.float64], *, muted: bool = False, width_in: float = 9.5
-) -> tuple[Figure, Axes]:
-    """A figure with the map drawn in metres (map frame, origin from the YAML), equal aspect."""
-    from matplotlib.figure import Figure
-    from matplotlib.transforms import Affine2D
-
-    x0, x1, y0, y1 = _view_box(m, focus_xy)
-    aspect = (y1 - y0) / max(x1 - x0, 1e-9)
-    plot_w = width_in - 1.6  # room for the colour bar
-    plot_h = min(max(plot_w * aspect, 4.0), 12.0)
-    fig = Figure(figsize=(width_in, plot_h + 1.3), layout="constrained")
-    ax = fig.subplots()
-    cells_per_screen_px = max((x1 - x0) / plot_w, (y1 - y0) / plot_h) / m.resolution_m / _DPI
-    rgb = _map_rgb(m, muted=muted, px_per_screen_px=cells_per_screen_px)
-    w_m, h_m = m.width_px * m.resolution_m, m.height_px * m.resolution_m
-    o = m.origin
-    # The image spans [0, W*res] x [0, H*res] in the grid frame, row 0 at the top; the YAML
-    # origin T_map_grid carries it into the map frame (a rotation when the origin has a yaw).
-    # Enlarged cells stay sharp squares; shrunk ones are filtered.
-    interp = "nearest" if cells_per_screen_px <= 1.0 else "antialiased"
-    im = ax.imshow(rgb, extent=(0.0, w_m, 0.0, h_m), origin="upper", interpolation=interp, zorder=0)
-    im.set_transform(Affine2D().rotate(o.yaw_rad).translate(o.x_m, o.y_m) + ax.transData)
-    ax.set_xlim(x0, x1)
-    ax.set_ylim(y0, y1)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m, map frame)")
-    ax.set_ylabel("y (m, map frame)")
-    ax.set_facecolor("#ebebeb" if muted else "#cdcdcd")  # the (faded) unknown grey of the map
-    return fig, ax
-
-
-def _map_legend(fig: Figure, ax: Axes) -> None:
-    """The legend below the map, where it hides nothing."""
-    handles, labels = ax.get_legend_handles_labels()
-    fig.legend(
-        handles,
-        labels,
-        loc="outside lower center",
-        ncols=min(4, len(labels)),
-        fontsize=8.5,
-        frameon=False,
-        markerscale=1.4,
-    )
-
-
-def _title_suffix(name: str | None) -> str:
-    return f" — {name}" if name else ""
-
-
-def _stats_line(summary: EvaluationSummary) -> str:
-    p = summary.position_error_m
-    return (
-        f"{summary.counts.localized} localized of {summary.counts.read}: mean {p.mean:.3f} m, "
-        f"median {p.median:.3f} m, p90 {p.p90:.3f} m, p99 {p.p99:.3f} m"
-    )
-
-
-#: Colours of the success bands (≤ 0.1 m, ≤ 0.25 m, ≤ 0.5 m, ≤ 1 m, more), good to bad.
-_BAND_COLORS = ("#1a9641", "#a6d96a", "#fdae61", "#e8590c", "#a50f15")
-
-
-def _bands(summary: EvaluationSummary, largest: float) -> tuple[Any, Any, list[float], list[str]]:
-    """Discrete colours for the success bands: (colormap, norm, band centres, band names)."""
-    from matplotlib.colors import BoundaryNorm, ListedColormap
-
-    bounds = [0.0, *(r.threshold for r in summary.position_success)]
-    top = max(largest, bounds[-1] * 1.5)
-    cmap = ListedColormap(list(_BAND_COLORS[: len(bounds)]))
-    norm = BoundaryNorm([*bounds, top], cmap.N)
-    edges = [*bounds, top]
-    centres = [(a + b) / 2 for a, b in itertools.pairwise(edges)]
-    names = [f"≤ {bounds[1]:g} m"] + [f"{a:g}–{b:g} m" for a, b in itertools.pairwise(bounds[1:])]
-    names.append(f"> {bounds[-1]:g} m")
-    return cmap, norm, centres, names
-
-
-def _band_colorbar(
-    fig: Figure, ax: Axes, mappable: Any, centres: list[float], labels: list[str], title: str
-) -> None:
-    cb = fig.colorbar(mappable, ax=ax, shrink=0.8, aspect=30, spacing="uniform")
-    cb.set_ticks(centres)
-    cb.set_ticklabels(labels, fontsize=8)
-    cb.set_label(title)
-
-
-def map_trajectory_png(
-    results: ScanResults, m: OccupancyMap, summary: EvaluationSummary, *, name: str | None = None
-) -> bytes:
-    """PNG: the map, the ground-truth path (line) and every estimate (dot coloured by its
-    success band: within 0.1, 0.25, 0.5, 1 m or more)."""
-    gt = results.gt_poses[:, :2]
-    est = results.est_poses[:, :2]
-    loc = results.localized
-    err = results.error_m
-    fig, ax = _map_figure(m, np.concatenate([gt, est[loc]]))
-    order = np.argsort(results.stamps_ns, kind="stable")
-    ax.plot(
-        gt[order, 0], gt[order, 1], color=_GT_COLOR, lw=1.1, alpha=0.75, label="ground-truth path", zorder=2
-    )
-    skipped = ~loc & np.isfinite(gt).all(axis=1)
-    if skipped.any():
-        ax.scatter(
-            gt[skipped, 0],
-            gt[skipped, 1],
-            marker="x",
-            s=22,
-            c="#6a3d9a",
-            lw=1.2,
-            zorder=3,
-            label=f"skipped scan ({int(skipped.sum())} with ground truth)",
-        )
-    idx = np.flatnonzero(loc)
-    idx = idx[np.argsort(err[idx], kind="stable")]  # largest errors drawn last, on top
-    cmap, norm, centres, names = _bands(summary, float(err[idx].max()))
-    sc = ax.scatter(
-        est[idx, 0],
-        est[idx, 1],
-        c=err[idx],
-        cmap=cmap,
-        norm=norm,
-        s=9,
-        lw=0.25,
-        edgecolors="#333333",
-        zorder=4,
-        label="estimate (colour = error)",
-    )
-    start = np.flatnonzero(np.isfinite(gt[order]).all(axis=1))
-    if start.size:
-        s0 = order[start[0]]
-        ax.plot(
-            gt[s0, 0],
-            gt[s0, 1],
-            marker="o",
-            ms=9,
-            mfc="none",
-            mec="#000000",
-            mew=1.8,
-            ls="",
-            zorder=5,
-            label="start of the path",
-        )
-    cum = [0.0, *(r.rate for r in summary.position_success), 1.0]
-    shares = [b - a for a, b in itertools.pairwise(cum)]
-    labels = [f"{nm}\n{100 * f:.1f} % of scans" for nm, f in zip(names, shares, strict=True)]
-    _band_colorbar(fig, ax, sc, centres, labels, "position error of the estimate")
-    _map_legend(fig, ax)
-    ax.set_title(f"Ground-truth path and estimates{_title_suffix(name)}\n{_stats_line(summary)}", fontsize=10)
-    return _png(fig)
-
-
-def worst_estimates_png(
-    results: ScanResults,
-    m: OccupancyMap,
-    summary: EvaluationSummary,
-    *,
-    fraction: float = WORST_FRACTION,
-    name: str | None = None,
-) -> bytes:
-    """PNG: the worst ``fraction`` of estimates as arrows from ground truth to estimate (paper Fig. 4)."""
-    gt = results.gt_poses[:, :2]
-    est = results.est_poses[:, :2]
-    err = results.error_m
-    worst = worst_indices(err, fraction)[::-1]  # smallest first: the worst are drawn on top
-    fig, ax = _map_figure(m, np.concatenate([gt, est[worst]]))
-    order = np.argsort(results.stamps_ns, kind="stable")
-    ax.plot(
-        gt[order, 0], gt[order, 1], color="#7f7f7f", lw=0.7, alpha=0.6, label="ground truth path", zorder=2
-    )
-    a, b = gt[worst], est[worst]
-    e = err[worst]
-    d = b - a
-    hi = float(e.max())
-    lo = float(e.min())
-    q = ax.quiver(
-        a[:, 0],
-        a[:, 1],
-        d[:, 0],
-        d[:, 1],
-        e,
-        cmap="plasma",
-        angles="xy",
-        scale_units="xy",
-        scale=1.0,
-        width=0.0032,
-        headwidth=4,
-        headlength=5,
-        headaxislength=4.5,
-        zorder=4,
-        clim=(lo, hi if hi > lo else lo + 1e-6),
-    )
-    ax.scatter(a[:, 0], a[:, 1], s=9, c="#2ca02c", lw=0, zorder=5, label="ground truth of a worst scan")
-    fig.colorbar(q, ax=ax, label="position error (m)", shrink=0.8, aspect=30)
-    _map_legend(fig, ax)
-    ax.set_title(
-        f"Worst {fraction * 100:g} % of estimates ({worst.size} arrows, ground truth → estimate)"
-        f"{_title_suffix(name)}\n{_stats_line(summary)}; shown: {lo:.3f} m to {hi:.3f} m",
-        fontsize=10,
-    )
-    return _png(fig)
-
-
-def _log_limits(values: NDArray[np.float64], marks: Sequence[float]) -> tuple[float, float]:
-    """Limits of a log axis showing ``values`` (all but the smallest 0.5 %) and the ``marks``."""
-    pos = values[np.isfinite(values) & (values > 0)]
-    lo_v = float(np.percentile(pos, 0.5)) if pos.size else min(marks)
-    hi_v = float(pos.max()) if pos.size else max(marks)
-    return min(lo_v, min(marks)) / 1.6, max(hi_v, max(marks)) * 1.6
-
-
-def _plain_log_ticks(axis: Any) -> None:
-    """Tick labels 0.01, 0.1, 1, 10 instead of powers of ten."""
-    from matplotlib.ticker import FuncFormatter
-
-    def minor(v: float, _pos: int | None) -> str:
-        lo, hi = sorted(axis.get_view_interval())
-        if v <= 0 or lo <= 0 or hi / lo > 100.0:  # two decades or more: the majors say enough
-            return ""
-        mantissa = round(v / 10.0 ** math.floor(math.log10(v)), 6)
-        return f"{v:g}" if mantissa in (2.0, 5.0) else ""
-
-    axis.set_major_formatter(FuncFormatter(lambda v, _pos: f"{v:g}"))
-    axis.set_minor_formatter(FuncFormatter(minor))
-
-
-def _cdf_panel(
-    ax: Axes,
-    errors: NDArray[np.float64],
-    rates: Sequence[SuccessRate],
-    *,
-    unit_label: str,
-    n_read: int,
-    what: str,
-) -> None:
-    from matplotlib.transforms import blended_transform_factory
-
-    e = np.sort(np.abs(errors))
-    n = e.size
-    lo, hi = _log_limits(e, [r.threshold for r in rates])
-    x = np.concatenate([[lo], np.maximum(e, lo), [hi]])
-    y = np.concatenate([[0.0], np.arange(1, n + 1) / n, [1.0]]) * 100.0
-    ax.step(x, y, where="post", color=_GT_COLOR, lw=1.8, label=f"of the {n} localized scans")
-    if n_read > n:
-        ax.step(
-            x,
-            y * n / n_read,
-            where="post",
-            color="#ff7f0e",
-            lw=1.2,
-            ls="--",
-            label=f"of all {n_read} scans read (skipped = failure)",
-        )
-    top = blended_transform_factory(ax.transData, ax.transAxes)
-    for r in rates:
-        ax.axvline(r.threshold, color="#555555", lw=0.8, ls=":")
-        ax.plot([r.threshold], [100 * r.rate], marker="o", ms=5, color="#d62728", zorder=5)
-        ax.text(
-            r.threshold,
-            1.01,
-            r.label.replace("≤ ", ""),
-            transform=top,
-            ha="center",
-            va="bottom",
-            fontsize=8,
-            color="#444444",
-        )
-    table = "\n".join(f"{r.label:>9}: {100 * r.rate:5.1f} %" for r in rates)
-    ax.text(
-        0.97,
-        0.05,
-        f"success rate\n{table}",
-        transform=ax.transAxes,
-        ha="right",
-        va="bottom",
-        fontsize=9,
-        family="monospace",
-        color="#b01010",
-        bbox={"boxstyle": "round,pad=0.4", "fc": "white", "ec": "#cccccc", "alpha": 0.95},
-    )
-    ax.set_xscale("log")
-    _plain_log_ticks(ax.xaxis)
-    ax.set_xlim(lo, hi)
-    ax.set_ylim(0, 102)
-    ax.set_xlabel(f"{what} ({unit_label}, log scale)")
-    ax.set_ylabel("scans with error ≤ x (%)")
-    ax.grid(True, which="both", alpha=0.25)
-    ax.legend(loc="upper left", fontsize=8)
-
-
-def error_cdf_png(results: ScanResults, summary: EvaluationSummary, *, name: str | None = None) -> bytes:
-    """PNG: cumulative distribution of the position (and heading) error, success thresholds marked."""
-    from matplotlib.figure import Figure
-
-    heading = summary.heading_error_deg is not None
-    fig = Figure(figsize=(12.0 if heading else 7.5, 4.8), layout="constrained")
-    axes = fig.subplots(1, 2 if heading else 1, squeeze=False)[0]
-    loc = results.localized
-    _cdf_panel(
-        axes[0],
-        results.error_m[loc],
-        summary.position_success,
-        unit_label="m",
-        n_read=summary.counts.read,
-        what="position error",
-    )
-    axes[0].set_title("Position error", fontsize=10, pad=14)
-    if heading:
-        _cdf_panel(
-            axes[1],
-            results.heading_error_deg[loc],
-            summary.heading_success,
-            unit_label="°",
-            n_read=summary.counts.read,
-            what="absolute heading error",
-        )
-        axes[1].set_title("Heading error", fontsize=10, pad=14)
-    fig.suptitle(f"Error distribution{_title_suffix(name)}", fontsize=11)
-    return _png(fig)
-
-
-def _rolling_median(values: NDArray[np.float64], window: int) -> NDArray[np.float64]:
-    """Centred running median of ``(K,)`` values over ``window`` samples (shorter at the ends)."""
-    k = values.size
-    if k == 0:
-        return values.copy()
-    w = max(1, min(window, k))
-    half = w // 2
-    padded = np.pad(values.astype(np.float64), (half, w - 1 - half), constant_values=np.nan)
-    return np.asarray(np.nanmedian(np.lib.stride_tricks.sliding_window_view(padded, w), axis=1))
-
-
-def error_over_time_png(
-    results: ScanResults, summary: EvaluationSummary, *, name: str | None = None
-) -> bytes:
-    """PNG: position (and heading) error of each scan over time since the first scan; skipped scans
-    as ticks along the bottom, coloured by reason."""
-    from matplotlib.figure import Figure
-    from matplotlib.transforms import blended_transform_factory
-
-    heading = summary.heading_error_deg is not None
-    fig = Figure(figsize=(11.0, 6.6 if heading else 4.4), layout="constrained")
-    axes = fig.subplots(2 if heading else 1, 1, squeeze=False, sharex=True)[:, 0]
-    order = np.argsort(results.stamps_ns, kind="stable")
-    t0 = int(results.stamps_ns[order[0]])
-    t_s = (results.stamps_ns - t0).astype(np.float64) * 1e-9
-    loc_sorted = order[results.localized[order]]
-    window = max(5, min(51, loc_sorted.size // 20 * 2 + 1))
-    panels: list[tuple[Axes, NDArray[np.float64], Sequence[SuccessRate], str]] = [
-        (axes[0], results.error_m, summary.position_success, "position error (m)")
-    ]
-    if heading:
-        abs_deg = np.abs(results.heading_error_deg)
-        panels.append((axes[1], abs_deg, summary.heading_success, "|heading error| (°)"))
-    reasons = [r for r, _ in summary.counts.skipped_reasons]
-    for ax, values, rates, label in panels:
-        v = values[loc_sorted]
-        tt = t_s[loc_sorted]
-        lo, hi = _log_limits(v, [r.threshold for r in rates])
-        ax.plot(
-            tt, np.maximum(v, lo), ls="", marker="o", ms=2.2, color=_GT_COLOR, alpha=0.7, label="per scan"
-        )
-        ax.plot(
-            tt,
-            np.maximum(_rolling_median(v, window), lo),
-            color="#ff7f0e",
-            lw=1.6,
-            label=f"running median ({window} scans)",
-        )
-        for r in rates:
-            ax.axhline(r.threshold, color="#555555", lw=0.8, ls=":")
-            ax.text(
-                1.002,
-                r.threshold,
-                r.label,
-                transform=blended_transform_factory(ax.transAxes, ax.transData),
-                fontsize=8,
-                va="center",
-                ha="left",
-                color="#444444",
-            )
-        trans = blended_transform_factory(ax.transData, ax.transAxes)
-        for i, reason in enumerate(reasons):
-            sel = np.array([s == reason for s in results.skip_reasons])
-            n_sel = int(sel.sum())
-            ax.plot(
-                t_s[sel],
-                np.full(n_sel, 0.02),
-                transform=trans,
-                ls="",
-                marker="|",
-                ms=9,
-                mew=1.2,
-                color=_SKIP_COLORS[i % len(_SKIP_COLORS)],
-                label=f"skipped: {reason} ({n_sel})",
-            )
-        ax.set_yscale("log")
-        _plain_log_ticks(ax.yaxis)
-        ax.set_ylim(lo, hi)
-        ax.set_ylabel(f"{label}, log scale")
-        ax.grid(True, which="both", alpha=0.25)
-    handles, labels = axes[0].get_legend_handles_labels()
-    fig.legend(
-        handles,
-        labels,
-        loc="outside lower center",
-        ncols=min(4, len(labels)),
-        fontsize=8.5,
-        frameon=False,
-        markerscale=1.5,
-    )
-    axes[-1].set_xlabel("time since the first scan (s)")
-    axes[-1].set_xlim(float(t_s.min()), max(float(t_s.max()), 1e-9))
-    fig.suptitle(f"Error over time{_title_suffix(name)}\n{_stats_line(summary)}", fontsize=10)
-    return _png(fig)
-
-
-_NICE_CELLS_M = (0.1, 0.2, 0.25, 0.5, 1.0, 2.0, 2.5, 5.0, 10.0, 20.0, 50.0)
-
-
-def heatmap_cell_m(xy: NDArray[np.float64], target_cells: int = 40) -> float:
-    """A round cell size (m) giving about ``target_cells`` cells along the longer side of the
-    ``(K, 2)`` points' bounding box."""
-    span = float((xy.max(axis=0) - xy.min(axis=0)).max()) if xy.size else 1.0
-    raw = max(span, 1e-6) / target_cells
-    return next((c for c in _NICE_CELLS_M if c >= raw), _NICE_CELLS_M[-1])
-
-
-def binned_mean(
-    xy: NDArray[np.float64], values: NDArray[np.float64], cell_m: float
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
-    """Mean of ``(K,)`` values per square cell of ``cell_m`` over ``(K, 2)`` points (map frame).
-
-    Returns ``(x_edges (X+1,), y_edges (Y+1,), mean (Y, X) NaN where empty, count (Y, X))``;
-    cells are aligned to multiples of ``cell_m``.
-    """
-    lo = np.floor(xy.min(axis=0) / cell_m) * cell_m
-    ij = np.floor((xy - lo) / cell_m).astype(np.int64)
-    nx, ny = int(ij[:, 0].max()) + 1, int(ij[:, 1].max()) + 1
-    flat = ij[:, 1] * nx + ij[:, 0]
-    count = np.bincount(flat, minlength=nx * ny).reshape(ny, nx)
-    total = np.bincount(flat, weights=values, minlength=nx * ny).reshape(ny, nx)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = np.where(count > 0, total / np.maximum(count, 1), np.nan)
-    x_edges = lo[0] + cell_m * np.arange(nx + 1)
-    y_edges = lo[1] + cell_m * np.arange(ny + 1)
-    return x_edges, y_edges, mean, count.astype(np.int64)
-
-
-def error_heatmap_png(
-    results: ScanResults, m: OccupancyMap, summary: EvaluationSummary, *, name: str | None = None
-) -> bytes:
-    """PNG: mean position error per square cell (binned by the ground-truth position) over the map."""
-    loc = results.localized
-    xy = results.gt_poses[loc, :2]
-    err = results.error_m[loc]
-    cell_m = heatmap_cell_m(xy)
-    xe, ye, mean, count = binned_mean(xy, err, cell_m)
-    fig, ax = _map_figure(m, xy, muted=True)
-    cmap, norm, centres, names = _bands(summary, float(np.nanmax(mean)))
-    mesh = ax.pcolormesh(
-        xe,
-        ye,
-        np.ma.masked_invalid(mean),
-        cmap=cmap,
-        norm=norm,
-        alpha=0.85,
-        edgecolors="face",
-        lw=0,
-        zorder=3,
-    )
-    band = np.digitize(mean[count > 0], norm.boundaries[1:-1], right=True)
-    per_band = np.bincount(band, minlength=len(names))
-    labels = [f"{nm}\n{int(k)} cells" for nm, k in zip(names, per_band, strict=True)]
-    _band_colorbar(fig, ax, mesh, centres, labels, "mean position error of the scans in the cell")
-    ax.set_title(
-        f"Mean position error per {cell_m:g} m × {cell_m:g} m cell, by ground-truth position"
-        f"{_title_suffix(name)}\n{int((count > 0).sum())} cells, median {int(np.median(count[count > 0]))} "
-        f"scans per cell; overall mean {summary.position_error_m.mean:.3f} m",
-        fontsize=10,
-    )
-    return _png(fig)
 
 
 # =========================================================================== HTML

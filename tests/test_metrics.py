@@ -18,7 +18,6 @@ from mapkit.evaluate.metrics import (
     position_errors_m,
     success_rates,
     summarize,
-    worst_indices,
 )
 
 NAN = math.nan
@@ -81,15 +80,6 @@ def test_success_rate_counts_errors_at_the_threshold() -> None:
     assert [r.count for r in rates] == [2, 3, 4, 4]
     assert [r.rate for r in rates] == pytest.approx([0.4, 0.6, 0.8, 0.8])
     assert [r.key for r in rates] == ["within_0.1_m", "within_0.25_m", "within_0.5_m", "within_1_m"]
-
-
-def test_worst_indices_takes_ceil_of_the_fraction_and_ignores_nan() -> None:
-    e = np.array([0.1, NAN, 5.0, 0.3, 2.0, 0.2, 0.0, 0.4, 0.5, 0.6, 0.7, 0.8])
-    assert worst_indices(e, 0.1).tolist() == [2, 4]  # 11 finite -> ceil(1.1) = 2
-    assert worst_indices(np.arange(30.0), 0.1).tolist() == [29, 28, 27]  # not 4 (float rounding)
-    assert worst_indices([NAN, NAN]).size == 0
-    with pytest.raises(ValueError, match="fraction"):
-        worst_indices(e, 0.0)
 
 
 # ----------------------------------------------------------------------------- the summary

@@ -1,4 +1,8 @@
-"""Training pictures: learning curves, the worst-predictions map, and the loop writing both."""
+"""Training pictures: learning curves, the worst-predictions map, and the loop writing both.
+
+The worst-arrows picture and :func:`worst_indices` are also the evaluation report's
+(``worst_estimates.png``): their NaN rule and the rotated-origin drawing are tested here.
+"""
 
 from __future__ import annotations
 
@@ -13,11 +17,12 @@ import torch
 
 from mapkit.geometry import Pose2D
 from mapkit.occupancy.generate import generate_apartment
-from mapkit.occupancy.occmap import OccupancyMap
+from mapkit.occupancy.occmap import FREE, OCCUPIED, OccupancyMap
 from mapkit.train.loop import TrainConfig, train
 from mapkit.train.plots import (
     curves_path,
     curves_png,
+    worst_arrows_figure,
     worst_indices,
     worst_path,
     worst_predictions_png,
@@ -114,10 +119,59 @@ def test_worst_indices_picks_exactly_the_top_fraction() -> None:
     assert worst_indices([1.0, 2.0, 3.0], 1.0).tolist() == [2, 1, 0]
     assert worst_indices([], 0.1).size == 0
     assert worst_indices([1.0, 1.0, 1.0, 1.0], 0.5).tolist() == [0, 1]  # ties: lower index
-    assert worst_indices([1.0, float("nan"), 2.0], 0.3).tolist() == [1]
     for bad in (0.0, -0.1, 1.5):
         with pytest.raises(ValueError, match="fraction"):
             worst_indices(err, bad)
+
+
+def test_worst_indices_never_ranks_a_missing_error() -> None:
+    """NaN = not localized (or no prediction): no error to rank, never among the worst, not counted."""
+    nan = float("nan")
+    assert worst_indices([1.0, nan, 2.0], 0.3).tolist() == [2]
+    e = np.array([0.1, nan, 5.0, 0.3, 2.0, 0.2, 0.0, 0.4, 0.5, 0.6, 0.7, 0.8])
+    assert worst_indices(e, 0.1).tolist() == [2, 4]  # 11 finite -> ceil(1.1) = 2, not ceil(1.2) of 12
+    assert worst_indices([nan, 3.0, float("inf"), nan], 1.0).tolist() == [1]
+    assert worst_indices([nan, nan]).size == 0
+
+
+def _marked_map(yaw_rad: float) -> tuple[OccupancyMap, np.ndarray, np.ndarray, np.ndarray]:
+    """A free 4 x 3 m map (0.1 m cells) with two 3 x 3-cell blocks; the blocks' centres; a free point."""
+    grid = np.full((30, 40), FREE, np.int8)
+    grid[5:8, 31:34] = OCCUPIED  # top right and bottom left: there a yaw moves the cells most
+    grid[20:23, 6:9] = OCCUPIED
+    m = OccupancyMap(grid=grid, resolution_m=0.1, origin=Pose2D(1.0, -2.0, yaw_rad))
+    return m, m.cell_centers_world(6, 32), m.cell_centers_world(21, 7), m.cell_centers_world(14, 18)
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.3])
+def test_worst_arrows_land_on_their_cells_on_a_rotated_map(yaw: float) -> None:
+    """An arrow from block A to block B: its ends, drawn in the map frame, lie on the blocks' pixels."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.collections import PathCollection
+    from matplotlib.quiver import Quiver
+
+    m, a, b, free = _marked_map(yaw)
+    fig = worst_arrows_figure(m, [free, a, [np.nan, np.nan]], [free + 0.01, b, free], fraction=0.5)
+    ax = fig.axes[0]
+    (q,) = (c for c in ax.collections if isinstance(c, Quiver))
+    np.testing.assert_allclose(q.XY, [a])  # the worst one only, from its ground truth ...
+    np.testing.assert_allclose(np.column_stack([q.U, q.V]), [b - a])  # ... to its estimate
+    (dots,) = (c for c in ax.collections if isinstance(c, PathCollection))
+    np.testing.assert_allclose(dots.get_offsets(), [a])
+    assert "1 without an error (not drawn)" in ax.get_title()
+
+    for artist in (*ax.collections, *ax.lines):
+        artist.set_visible(False)  # look at the map under the overlay
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    rgba = np.asarray(canvas.buffer_rgba())
+
+    def shade(p: np.ndarray) -> float:
+        x, y = ax.transData.transform(p)
+        return float(rgba[int(rgba.shape[0] - y), int(x), :3].mean())
+
+    assert shade(a) < 60 and shade(b) < 60, "the arrow's ends are not on the blocks of the map"
+    assert shade(free) > 200
 
 
 def test_train_writes_both_pictures(tmp_path: Path) -> None:

@@ -312,8 +312,10 @@ def test_report_directory_must_not_hold_an_input(tmp_path: Path, room: Occupancy
 
 
 def test_modules_do_not_import_matplotlib() -> None:
+    """Nor torch: the figures draw with mapkit.train.plots, which imports torch only to predict."""
     code = (
-        "import sys, mapkit.evaluate.metrics, mapkit.evaluate.report\n"
+        "import sys, mapkit.evaluate.metrics, mapkit.evaluate.report, mapkit.evaluate.figures\n"
+        "import mapkit.train.plots\n"
         "print(','.join(sorted(m for m in sys.modules if m.split('.')[0] in ('matplotlib', 'torch'))))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
