@@ -27,34 +27,67 @@ __all__ = ["Hypotheses", "Localizer"]
 
 @dataclass(frozen=True, eq=False)
 class Hypotheses:
-    """``K`` pose hypotheses for each of ``N`` scans, best first.
+    """``K`` pose hypotheses for each of ``N`` scans, best first, and the decision about them.
 
     Attributes:
         poses: ``(N, K, 3)`` ``[x_m, y_m, yaw_rad]`` of the base in the map frame. The yaw
             is the one given to :meth:`Localizer.localize` when the localizer does not
-            estimate heading (``heading_estimated`` False).
-        scores: ``(N, K)`` in ``[0, 1]``, non-increasing along ``K``; how much the localizer
-            believes each hypothesis. A localizer with a single hypothesis and no notion of
-            confidence reports 1.0 (it says nothing about ambiguity).
+            estimate heading (``heading_estimated`` False). A scan with fewer than ``K``
+            hypotheses has NaN rows at the end; a scan that was not localized has only NaN.
+        scores: ``(N, K)`` in ``[0, 1]``, non-increasing along ``K`` (NaN where the pose is
+            NaN); how well each hypothesis explains the scan. A localizer with a single
+            hypothesis and no notion of confidence reports 1.0 (it says nothing about
+            ambiguity).
         heading_estimated: whether the yaw comes from the scan (True) or was given (False).
+        covariance: ``(N, 3, 3)`` covariance of the best pose (x, y in m², yaw in rad²),
+            NaN where not localized; ``None`` when the localizer has no notion of it.
+        confident: ``(N,)`` the best hypothesis can be trusted (the localizer's calibrated
+            rule); ``None`` when the localizer makes no such decision.
+        ambiguous: ``(N,)`` another place (the runner-up, ``poses[:, 1]``) explains the scan
+            nearly as well as the best; ``None`` when not decided.
+        reasons: ``(N,)`` why a scan was not localized (``""`` where it was); ``None`` when
+            every scan gets a pose.
     """
 
     poses: NDArray[np.float64]
     scores: NDArray[np.float64]
     heading_estimated: bool
+    covariance: NDArray[np.float64] | None = None
+    confident: NDArray[np.bool_] | None = None
+    ambiguous: NDArray[np.bool_] | None = None
+    reasons: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         p, s = np.asarray(self.poses), np.asarray(self.scores)
         if p.ndim != 3 or p.shape[2] != 3 or s.shape != p.shape[:2]:
             raise ValueError(f"poses must be (N, K, 3) and scores (N, K), got {p.shape} and {s.shape}")
+        n = p.shape[0]
+        if self.covariance is not None and np.shape(self.covariance) != (n, 3, 3):
+            raise ValueError(f"covariance must be ({n}, 3, 3), got {np.shape(self.covariance)}")
+        for name in ("confident", "ambiguous"):
+            v = getattr(self, name)
+            if v is not None and np.shape(v) != (n,):
+                raise ValueError(f"{name} must be ({n},), got {np.shape(v)}")
+        if self.reasons is not None and len(self.reasons) != n:
+            raise ValueError(f"reasons must have {n} entries, got {len(self.reasons)}")
 
     @property
     def n(self) -> int:
         return int(self.poses.shape[0])
 
     def best(self) -> NDArray[np.float64]:
-        """``(N, 3)`` the first (best) hypothesis of every scan."""
+        """``(N, 3)`` the first (best) hypothesis of every scan (NaN where not localized)."""
         return np.asarray(self.poses[:, 0, :], dtype=np.float64)
+
+    def localized(self) -> NDArray[np.bool_]:
+        """``(N,)`` whether the scan got a pose at all."""
+        return np.asarray(np.all(np.isfinite(self.poses[:, 0, :]), axis=1))
+
+    def reason(self, i: int) -> str:
+        """Why scan ``i`` was not localized (``""`` when it was)."""
+        if self.reasons is not None:
+            return self.reasons[i]
+        return "" if bool(self.localized()[i]) else "not localized"
 
 
 class Localizer(Protocol):
