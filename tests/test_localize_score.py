@@ -36,8 +36,8 @@ def test_a_noise_free_scan_at_its_pose_scores_one(scorer: ScanScorer) -> None:
 def test_the_score_falls_away_from_the_pose(scorer: ScanScorer) -> None:
     pose = _free_pose(scorer)
     scan = scorer.expected_ranges(pose[None])
-    near = pose + [0.02, 0.0, 0.0]
-    far = pose + [0.6, 0.3, 0.5]
+    near = pose + np.array([0.02, 0.0, 0.0])
+    far = pose + np.array([0.6, 0.3, 0.5])
     s = scorer.score(scan, np.stack([pose, near, far])[None])[0]
     assert s[0] > s[1] > s[2]
     assert s[1] > 0.9 and s[2] < 0.5

@@ -55,7 +55,8 @@ class DecisionRule:
         for name in ("nms_radius_m", "nms_yaw_rad"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise UsageError(f"decision rule: {name} must be >= 0")
-        if isinstance(self.min_returns, bool) or not isinstance(self.min_returns, int) or self.min_returns < 1:
+        n = self.min_returns
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise UsageError(f"decision rule: min_returns must be an integer >= 1, got {self.min_returns!r}")
         for name in ("min_score", "ambiguity_gap", "confident_score", "confident_gap"):
             v = getattr(self, name)
