@@ -35,6 +35,7 @@ def _cmd(args: argparse.Namespace) -> int:
         base_frame=args.base_frame,
         max_dt_s=args.max_dt,
         heading=args.heading,
+        gt_in=args.gt_in,
         device=args.device,
         batch_size=args.batch_size,
         threads=args.threads,
@@ -54,6 +55,7 @@ def _cmd(args: argparse.Namespace) -> int:
         force=args.force,
         progress=not args.quiet,
         warn=warn,
+        info=say,
     )
     say(format_summary(rep.summary, report_dir=rep.out_dir))
     return 0
@@ -68,7 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
         "trajectory_gt.tum (for evo), pictures and index.html. Ground truth: a PoseStamped, "
         "PoseWithCovarianceStamped or Odometry topic, or the /tf chain from --gt-frame to the laser; "
         "found automatically unless --gt-topic is given. Poses recorded in the source map's frame are "
-        "carried into a cleaned map's frame with the transform `mapkit clean` stored.",
+        "carried into a cleaned map's frame with the transform `mapkit clean` stored; a recording from "
+        "`mapkit simulate` says which map's frame its ground truth is in (see --gt-in).",
         epilog=EXAMPLES,
         formatter_class=help_formatter(),
     )
@@ -90,6 +93,14 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--gt-topic", help="ground truth topic, or /tf (default: found automatically)")
     g.add_argument("--gt-frame", default="map", help="frame of the ground truth (default %(default)s)")
     g.add_argument(
+        "--gt-in",
+        choices=["auto", "source", "map"],
+        default="auto",
+        help="the map frame the ground truth is in: map (the --map's own: no transform), source (the map "
+        "the --map was cleaned from: carried with its T_clean_source), auto: what the recording says "
+        "(mapkit simulate says it), else source (default)",
+    )
+    g.add_argument(
         "--base-frame", default="base_link", help="robot base frame in /tf_static (default %(default)s)"
     )
     g.add_argument(
@@ -107,7 +118,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="gt: rotate each scan with the ground-truth yaw (the paper's known heading); model: the model "
         "estimates it; auto: what the model needs (default)",
     )
-    g2.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="default %(default)s")
+    g2.add_argument(
+        "--device",
+        choices=["auto", "cpu", "cuda"],
+        default="auto",
+        help="where the model runs; auto: cuda when available, else cpu (default %(default)s)",
+    )
     g2.add_argument(
         "--batch-size", type=int, default=256, help="scans per inference call (default %(default)s)"
     )

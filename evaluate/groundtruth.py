@@ -1,8 +1,8 @@
 """Ground truth for recorded scans: association by time and the frame of a cleaned map.
 
-Reading the trajectories is :mod:`mapkit.recordings.bags`' job
-(:func:`mapkit.recordings.bags.read_ground_truth` gives a
-:class:`~mapkit.recordings.bags.Trajectory2D` of the laser's pose ``T_map_laser``); this
+Reading the trajectories is :mod:`mapkit.recordings.trajectories`' job
+(:func:`mapkit.recordings.trajectories.read_ground_truth` gives a
+:class:`~mapkit.recordings.trajectories.Trajectory2D` of the laser's pose ``T_map_laser``); this
 module is numpy only.
 
 Association (:func:`associate`)
@@ -15,18 +15,32 @@ when both neighbours lie within ``max_dt_ns`` of it, or a sample has its exact s
 scans keep NaN poses and a reason code (:data:`REASONS`): before the first or after the last
 ground truth sample, or in a gap of the ground truth wider than that.
 
-Frames (:func:`to_clean_frame`)
--------------------------------
-Ground truth is recorded in the frame of the map the robot ran in (the *source* map).
+Frames (:func:`ground_truth_frame`, :func:`to_clean_frame`)
+-----------------------------------------------------------
+A real robot records ground truth in the frame of the map it ran in (the *source* map).
 ``mapkit clean`` deskews and crops, and stores ``T_clean_source`` (the pose of the source
 frame in the cleaned frame) in the cleaned map's YAML; ``T_clean_laser = T_clean_source *
 T_source_laser`` carries the poses over. :func:`ground_truth_in_map` reads the transform
 from the map (identity for a map that ``mapkit clean`` did not write).
+
+A recording can also say which map's frame its ground truth is in
+(:class:`~mapkit.recordings.trajectories.MapFrame`; ``mapkit simulate`` does, and it drives
+in the cleaned map by default, so its ground truth is *already* in the cleaned frame).
+:func:`ground_truth_frame` decides, with ``gt_in``:
+
+* ``"map"``: the ground truth is in the evaluation map's frame: no transform;
+* ``"source"``: it is in the frame of the map the evaluation map was cleaned from:
+  ``T_clean_source`` (identity for a map that was not cleaned);
+* ``"auto"`` (the default): what the recording says (its map, the evaluation map's source,
+  or another cleaning of that source: ``T_map_source * T_recorded_source^-1``); a
+  recording that does not say is taken as ``"source"``.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -34,17 +48,20 @@ from numpy.typing import ArrayLike, NDArray
 from mapkit.errors import UsageError
 from mapkit.geometry import Pose2D, se2_compose, wrap_angle
 from mapkit.occupancy.occmap import OccupancyMap
-from mapkit.recordings.bags import Trajectory2D
+from mapkit.recordings.trajectories import MapFrame, Trajectory2D
 
 __all__ = [
     "DEFAULT_MAX_DT_NS",
+    "GT_IN",
     "REASONS",
     "REASON_AFTER",
     "REASON_BEFORE",
     "REASON_GAP",
     "REASON_OK",
     "Association",
+    "GroundTruthFrame",
     "associate",
+    "ground_truth_frame",
     "ground_truth_in_map",
     "to_clean_frame",
 ]
@@ -178,3 +195,81 @@ def ground_truth_in_map(poses: ArrayLike, m: OccupancyMap) -> NDArray[np.float64
 
     T, _source = source_link(m)
     return to_clean_frame(poses, T)
+
+
+#: The values of ``gt_in`` (``evaluate --gt-in``).
+GT_IN = ("auto", "source", "map")
+
+
+@dataclass(frozen=True)
+class GroundTruthFrame:
+    """How ground truth poses go into the evaluation map's frame (:func:`ground_truth_frame`)."""
+
+    T_map_gt: Pose2D
+    """The pose of the ground truth's frame in the evaluation map's frame:
+    ``T_map_laser = T_map_gt * T_gt_laser``."""
+    used: Literal["map", "source", "recorded"]
+    """``"map"``: taken as in the map's own frame; ``"source"``: in the frame the map was
+    cleaned from; ``"recorded"``: in another map that the recording names, linked to this one."""
+    text: str
+    """One line for the user: which frame, and why."""
+
+
+def _pose_text(T: Pose2D) -> str:
+    return f"[{T.x_m:.3f} m, {T.y_m:.3f} m, {math.degrees(T.yaw_rad):.2f} deg]"
+
+
+def ground_truth_frame(
+    m: OccupancyMap, recorded: MapFrame | None, gt_in: str = "auto", *, map_name: str | None = None
+) -> GroundTruthFrame:
+    """The frame of a recording's ground truth and how it goes into map ``m`` (module docstring).
+
+    ``recorded`` is what the recording says (:func:`mapkit.recordings.trajectories.read_map_frame`,
+    ``None`` when it does not say); ``map_name`` names ``m`` in the text. Raises
+    :class:`UsageError` for another ``gt_in``, and with ``"auto"`` when the recording names a
+    map that nothing links to ``m`` (pass ``"map"`` or ``"source"`` to say).
+    """
+    from mapkit.occupancy.clean import source_link
+
+    if gt_in not in GT_IN:
+        raise UsageError(f"--gt-in must be one of {', '.join(GT_IN)}, got {gt_in!r}")
+    name = map_name or (m.source_path.name if m.source_path is not None else "the map")
+    T_map_source, source = source_link(m)
+    cleaned = "T_clean_source" in m.mapkit_meta
+    if gt_in == "map":
+        return GroundTruthFrame(Pose2D(), "map", f"--gt-in map: in the frame of {name}, used as recorded")
+    carried = f"carried into {name} with its T_clean_source {_pose_text(T_map_source)}"
+    if gt_in == "source":
+        what = (
+            f"{carried} (from {source or 'its source'})"
+            if cleaned
+            else f"{name} was not cleaned: used as recorded"
+        )
+        return GroundTruthFrame(T_map_source, "source", f"--gt-in source: in the source map's frame; {what}")
+    if recorded is None:
+        unsaid = "the recording does not say which map frame its ground truth is in:"
+        if not cleaned:
+            return GroundTruthFrame(
+                Pose2D(), "source", f"{unsaid} taken as the frame of {name} (not a cleaned map)"
+            )
+        return GroundTruthFrame(
+            T_map_source,
+            "source",
+            f"{unsaid} taken as the source map's ({source or 'unknown'}), {carried} "
+            "(--gt-in map if it is in the cleaned map's frame)",
+        )
+    said = f"the recording says its ground truth is in the frame of {recorded.name}"
+    here = MapFrame.of_map(m)
+    T = recorded.T_to(here)
+    if T is None:
+        raise UsageError(
+            f"{said}, which is neither {name} nor linked to it by mapkit clean: pass --gt-in map or "
+            "--gt-in source to say which frame it is in"
+        )
+    if recorded.same_frame(here):
+        return GroundTruthFrame(Pose2D(), "map", f"{said}, the map's own: used as recorded")
+    if recorded.T_clean_source is None and cleaned:
+        return GroundTruthFrame(T, "source", f"{said}, the map {name} was cleaned from: {carried}")
+    return GroundTruthFrame(
+        T, "recorded", f"{said}, linked to {name} by mapkit clean: carried with {_pose_text(T)}"
+    )

@@ -3,15 +3,17 @@
 :func:`evaluate_recording` is what ``evaluate BAG --model model.pt --map clean.yaml -o report/``
 runs:
 
-1. **Scans** from the bag (:func:`mapkit.recordings.bags.read_scans`), in the scanner's beam order.
+1. **Scans** from the bag (:func:`mapkit.recordings.laserscans.read_scans`), in the scanner's beam order.
    When their beams differ from the model's, each model beam takes the nearest recorded beam
    by direction in the robot base frame (mount yaw included) if one lies within half a
    recorded beam spacing (:func:`resample_to_model`); a model beam the recording does not
    cover refuses the bag.
-2. **Ground truth** of the laser (:func:`mapkit.recordings.bags.read_ground_truth`), associated with
+2. **Ground truth** of the laser (:func:`mapkit.recordings.trajectories.read_ground_truth`), associated with
    each scan by time (:func:`mapkit.evaluate.groundtruth.associate`: linear position,
-   shortest-arc yaw, ``max_dt``), carried into the cleaned map's frame with the
-   ``T_clean_source`` that ``mapkit clean`` stored, then from the laser to the robot base with
+   shortest-arc yaw, ``max_dt``), carried into the evaluation map's frame
+   (:func:`mapkit.evaluate.groundtruth.ground_truth_frame`, ``gt_in``: as the recording says
+   which map's frame it is in, else from the source map with the ``T_clean_source`` that
+   ``mapkit clean`` stored), then from the laser to the robot base with
    the recording's mount (``T_map_base = T_map_laser * T_base_laser^-1``): the frame the model
    was trained in (``poses.npy`` is ``T_map_base``).
 3. **Localizing** the scans that have ground truth, batched, through the
@@ -24,7 +26,8 @@ runs:
    trajectories, pictures, index.html, written atomically.
 
 Errors are :class:`~mapkit.errors.MapkitError` with one line each; warnings (a model trained
-on another scanner whose beams could be resampled, another laser mount) go to ``warn``.
+on another scanner whose beams could be resampled, another laser mount) go to ``warn``, and
+what it used (device, map, ground truth source and frame; one line each) to ``info``.
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ from mapkit.localize.interface import Localizer
 from mapkit.occupancy.occmap import OccupancyMap, load_map
 from mapkit.scans.scanner import ScannerModel
 
-__all__ = ["EvaluateOptions", "EvaluationError", "evaluate_recording", "resample_to_model"]
+__all__ = ["EvaluateOptions", "EvaluationError", "evaluate_recording", "resample_to_model", "resolve_device"]
 
 #: Scans timed one by one for the latency figures (all of them up to this many).
 LATENCY_SCANS = 500
@@ -63,13 +66,31 @@ class EvaluateOptions:
     base_frame: str = "base_link"
     max_dt_s: float = 0.05
     heading: str = "auto"  # "gt" (yaw from ground truth) or "model"; auto: what the model needs
-    device: str = "cpu"
+    gt_in: str = "auto"  # the ground truth's map frame: "map", "source", auto: what the recording says
+    device: str = "auto"  # "cpu", "cuda"; auto: cuda when available, else cpu
     batch_size: int = 256
     threads: int | None = None
     check_map: bool = True  # refuse a model trained on another map
 
     def as_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def resolve_device(name: str) -> str:
+    """``auto``, ``cpu`` or ``cuda`` -> ``cpu`` or ``cuda`` (``auto``: cuda when available).
+
+    Raises :class:`UsageError` for ``cuda`` on a machine without CUDA, and for other names.
+    """
+    import torch
+
+    if name not in ("auto", "cpu", "cuda"):
+        raise UsageError(f"--device must be auto, cpu or cuda, got {name!r}")
+    available = bool(torch.cuda.is_available())
+    if name == "cuda" and not available:
+        raise UsageError("CUDA is not available on this machine; use --device cpu")
+    if name == "auto":
+        return "cuda" if available else "cpu"
+    return name
 
 
 def resample_to_model(
@@ -119,47 +140,55 @@ def evaluate_recording(
     force: bool = False,
     progress: bool = True,
     warn: Callable[[str], None] | None = None,
+    info: Callable[[str], None] | None = None,
 ) -> Any:
     """Run the whole evaluation (module docstring) and return the written report
     (:class:`mapkit.evaluate.report.Report`: ``out_dir``, ``files``, ``summary``).
 
     ``model`` is a checkpoint path (the pose network, checked against ``map_path``), or any
     :class:`~mapkit.localize.interface.Localizer` (then ``map_path`` is required and not checked).
+    Missing parent directories of ``out_dir`` are created when the report is written.
     """
     import torch
 
-    from mapkit.evaluate.groundtruth import REASONS, associate, ground_truth_in_map
+    from mapkit.evaluate.groundtruth import REASONS, associate, ground_truth_frame, to_clean_frame
     from mapkit.evaluate.metrics import ScanResults
     from mapkit.evaluate.report import ReportSources, write_report
     from mapkit.fileio import check_writable
-    from mapkit.recordings.bags import read_ground_truth, read_scans
+    from mapkit.recordings.laserscans import read_scans
+    from mapkit.recordings.trajectories import read_ground_truth, read_map_frame
     from mapkit.scans.synth import grid_sha256
     from mapkit.threads import choose_threads
     from mapkit.train.infer import NetLocalizer
 
     opts = options or EvaluateOptions()
     say = warn or (lambda _m: None)
+    tell = info or (lambda _m: None)
     bag, out_dir = Path(bag), Path(out_dir)
     if opts.max_dt_s < 0 or not math.isfinite(opts.max_dt_s):
         raise UsageError(f"--max-dt must be a finite number of seconds >= 0, got {opts.max_dt_s}")
-    check_writable(out_dir, force=force)  # refuse an existing report before any work
+    device = resolve_device(opts.device)
+    # refuse an existing report, or one below a file, before any work
+    check_writable(out_dir, force=force)
 
     model_path: Path | None = None
     loc: Localizer
     trained_map: dict[str, Any] | None = None
     if isinstance(model, (str, Path)):
         model_path = Path(model)
-        net = NetLocalizer.from_checkpoint(model_path, device=opts.device, batch_size=opts.batch_size)
+        net = NetLocalizer.from_checkpoint(model_path, device=device, batch_size=opts.batch_size)
         trained_map = net.meta["dataset_meta"].get("map", {})
         loc = net
     else:
         loc = model
+    picked = ""
     if map_path is None:
         if trained_map is None or not trained_map.get("path"):
             raise UsageError("no --map given and the model does not record its map")
         map_path = Path(trained_map["path"])
         if not map_path.exists():
             raise UsageError(f"the model's map {map_path} is not there any more; pass --map")
+        picked = " (the map the model was trained on)"
     m: OccupancyMap = load_map(map_path)
     if trained_map is not None and grid_sha256(m) != trained_map.get("grid_sha256"):
         msg = f"the model {model_path} was trained on another map ({trained_map.get('path')}), not {map_path}"
@@ -176,6 +205,11 @@ def evaluate_recording(
         raise UsageError(
             "this model was trained with the heading known and cannot estimate it: use --heading gt"
         )
+
+    frame = ground_truth_frame(m, read_map_frame(bag), opts.gt_in, map_name=str(map_path))
+    if model_path is not None:
+        tell(f"device  {device}")
+    tell(f"map     {map_path}{picked}")
 
     scans = read_scans(bag, opts.scan_topic, base_frame=opts.base_frame, progress=progress)
     if len(scans) == 0:
@@ -205,13 +239,15 @@ def evaluate_recording(
         base_frame=opts.base_frame,
         progress=progress,
     )
+    tell(f"truth   {traj.source}")
+    tell(f"frame   {frame.text}")
     assoc = associate(scans.stamp_ns, traj, round(opts.max_dt_s * 1e9))
     if assoc.n_valid == 0:
         counts = ", ".join(f"{k}: {v}" for k, v in assoc.reason_counts().items())
         raise EvaluationError(
             f"{bag}: no scan has ground truth within --max-dt {opts.max_dt_s:g} s ({traj.source}; {counts})"
         )
-    T_map_laser = ground_truth_in_map(assoc.xy_yaw, m)  # (N, 3), NaN where no ground truth
+    T_map_laser = to_clean_frame(assoc.xy_yaw, frame.T_map_gt)  # (N, 3), NaN where no ground truth
     gt_base = se2_compose(T_map_laser, se2_inverse(scans.scanner.T_base_laser.as_array()))
     reasons = ["" if ok else REASONS[int(c)] for ok, c in zip(assoc.valid, assoc.reason, strict=True)]
 
@@ -257,6 +293,9 @@ def evaluate_recording(
         "heading_resolved": heading,
         "scan_topic_resolved": scans.topic,
         "ground_truth": traj.source,
+        "ground_truth_frame": frame.text,
+        "gt_in_resolved": frame.used,
+        "device_resolved": device,
         "poses": "T_map_base: robot base in the map frame (ground truth carried from the laser "
         "with the recording's mount)",
         "batched_inference_threads": threads,

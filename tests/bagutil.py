@@ -226,8 +226,11 @@ def write_bag(
     tf: Sequence[Sequence[StaticTF]] = (),
     chatter: bool = True,
     poses: Sequence[PoseTopic] = (),
+    custom_data: dict[str, str] | None = None,
 ) -> Path:
     """Write a recording at ``path`` (a file for ``mcap``/``ros1``, a directory otherwise).
+
+    ``custom_data`` goes into a ROS 2 bag's metadata (rosbag2 ``custom_data``; ROS 1 has none).
 
     ``tf`` is a list of ``/tf`` messages, each a list of transforms, stamped
     ``T0_NS + 2 + i * SCAN_PERIOD_NS`` (0.1 s apart). Scan ``k`` of the ``j``-th
@@ -245,7 +248,10 @@ def write_bag(
         return path
     storage = StoragePlugin.SQLITE3 if kind == "db3-dir" else StoragePlugin.MCAP
     bagdir = path if kind != "mcap" else path.parent / (path.name + ".dir")
-    with Writer2(bagdir, version=9, storage_plugin=storage) as w2:
+    writer2 = Writer2(bagdir, version=9, storage_plugin=storage)
+    for key, value in (custom_data or {}).items():
+        writer2.set_custom_data(key, value)
+    with writer2 as w2:
         conns2: dict[str, Any] = {}
         for topic, msgtype, t, msg in records:
             if topic not in conns2:

@@ -13,14 +13,9 @@ import pytest
 
 from mapkit.errors import MapkitError
 from mapkit.geometry import Pose2D
-from mapkit.recordings.bags import (
-    BagError,
-    laserscan_topics,
-    open_bag,
-    read_first_scan,
-    read_static_transform,
-    scanner_from_bag,
-)
+from mapkit.recordings.bagfile import BagError, laserscan_topics, open_bag
+from mapkit.recordings.laserscans import read_first_scan, scanner_from_bag
+from mapkit.recordings.tftree import read_static_transform
 from tests.bagutil import ScanSpec, StaticTF, write_bag
 from tests.conftest import shared_path
 
@@ -355,7 +350,8 @@ def test_open_bag_accepts_strings(tmp_path: Path) -> None:
 
 def test_importing_bags_loads_neither_rosbags_nor_heavy_packages() -> None:
     code = (
-        "import sys, mapkit.recordings.bags\n"
+        "import sys, mapkit.recordings.bagfile, mapkit.recordings.tftree, mapkit.recordings.laserscans, "
+        "mapkit.recordings.trajectories, mapkit.recordings.writer\n"
         "print(','.join(sorted(m for m in sys.modules if m.split('.')[0] in "
         "('torch', 'rosbags', 'matplotlib', 'open3d'))))\n"
     )

@@ -10,17 +10,22 @@ import pytest
 
 from mapkit.errors import OutputExistsError, UsageError
 from mapkit.geometry import Pose2D, se2_compose, wrap_angle
-from mapkit.recordings.bags import (
-    BagError,
-    RecordingFrames,
+from mapkit.occupancy.clean import CleanOptions, clean_map_file, source_link
+from mapkit.occupancy.degrade import slam_like
+from mapkit.occupancy.generate import generate_apartment
+from mapkit.occupancy.occmap import load_map, save_map
+from mapkit.recordings.bagfile import BagError, read_custom_data
+from mapkit.recordings.laserscans import read_scans
+from mapkit.recordings.trajectories import (
+    MAP_FRAME_KEY,
+    MapFrame,
     Trajectory2D,
-    laserscan_geometry,
     read_ground_truth,
+    read_map_frame,
     read_pose_topic,
-    read_scans,
     read_tf_trajectory,
-    write_recording,
 )
+from mapkit.recordings.writer import RecordingFrames, laserscan_geometry, write_recording
 from mapkit.scans.scanner import ScannerModel, scanner_preset
 from tests.bagutil import SCAN_PERIOD_NS, T0_NS, PoseTopic, ScanSpec, StaticTF, write_bag
 from tests.conftest import shared_path
@@ -426,6 +431,58 @@ def test_recording_bad_input(tmp_path: Path) -> None:
     with pytest.raises(UsageError, match="must differ"):
         RecordingFrames(base_frame="map")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_recording_states_the_map_frame_of_its_ground_truth(tmp_path: Path) -> None:
+    tilted = slam_like(generate_apartment(2, size_m=(6.0, 5.0), seed=1), tilt_deg=4.0, seed=0)
+    src_yaml = save_map(tilted, tmp_path / "tilted.yaml")[0]
+    clean_yaml = clean_map_file(src_yaml, tmp_path / "clean.yaml", options=CleanOptions()).yaml_path
+    stamps, poses, ranges, scanner = _run(3)
+    kw = {"stamp_ns": stamps, "ranges_m": ranges, "T_map_base": poses, "scanner": scanner}
+    for name, yaml_path in (("src.mcap", src_yaml), ("clean.mcap", clean_yaml)):
+        m = load_map(yaml_path)
+        out = write_recording(
+            tmp_path / name,
+            custom_data={"mine": "kept"},
+            ground_truth_map=m,
+            **kw,  # type: ignore[arg-type]
+        )
+        assert read_custom_data(out)["mine"] == "kept"
+        assert read_map_frame(out) == MapFrame.of_map(m)
+    src, clean = read_map_frame(tmp_path / "src.mcap"), read_map_frame(tmp_path / "clean.mcap")
+    assert src is not None and clean is not None
+    assert src.T_clean_source is None and src.yaml_path == str(src_yaml.resolve())
+    assert clean.T_clean_source == source_link(load_map(clean_yaml))[0]
+    assert clean.source == str(src_yaml.resolve()) and clean.source_sha256 == src.image_sha256
+    assert clean.T_clean_source is not None and abs(math.degrees(clean.T_clean_source.yaw_rad)) > 2
+    # a bag that states nothing
+    plain = write_recording(tmp_path / "plain.mcap", **kw)  # type: ignore[arg-type]
+    assert read_custom_data(plain) == {} and read_map_frame(plain) is None
+
+
+@pytest.mark.parametrize(
+    "kind, name", [("mcap", "a.mcap"), ("mcap-dir", "d"), ("db3-dir", "s"), ("ros1", "r.bag")]
+)
+def test_custom_data_of_every_kind(tmp_path: Path, kind: str, name: str) -> None:
+    path = write_bag(tmp_path / name, kind, custom_data={"k": "v", "x": "1"})  # type: ignore[arg-type]
+    assert read_custom_data(path) == ({} if kind == "ros1" else {"k": "v", "x": "1"})
+
+
+def test_custom_data_without_an_mcap_summary_and_damaged(tmp_path: Path) -> None:
+    path = write_bag(tmp_path / "a.mcap", "mcap", custom_data={MAP_FRAME_KEY: "{}"})
+    data = bytearray(path.read_bytes())
+    data[-37 + 9 : -37 + 17] = bytes(8)  # no summary offset: the records are walked instead
+    walked = tmp_path / "walked.mcap"
+    walked.write_bytes(bytes(data))
+    assert read_custom_data(walked) == {MAP_FRAME_KEY: "{}"}
+    with pytest.raises(BagError, match=r"walked\.mcap: the mapkit\.map_frame metadata is damaged"):
+        read_map_frame(walked)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[:-20])
+    with pytest.raises(BagError, match=r"cannot read .*cut\.mcap: its MCAP metadata is damaged"):
+        read_custom_data(cut)
+    with pytest.raises(BagError, match="bag not found"):
+        read_custom_data(tmp_path / "nope.mcap")
 
 
 def test_laserscan_geometry_is_float32() -> None:

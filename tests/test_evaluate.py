@@ -15,14 +15,21 @@ from numpy.typing import ArrayLike, NDArray
 
 from mapkit.errors import MapkitError, OutputExistsError, UsageError
 from mapkit.evaluate.cli import main as evaluate_main
-from mapkit.evaluate.run import EvaluateOptions, EvaluationError, evaluate_recording, resample_to_model
+from mapkit.evaluate.run import (
+    EvaluateOptions,
+    EvaluationError,
+    evaluate_recording,
+    resample_to_model,
+    resolve_device,
+)
 from mapkit.geometry import Pose2D, se2_compose
 from mapkit.localize.interface import Hypotheses
-from mapkit.occupancy.clean import CleanOptions, clean_map
+from mapkit.occupancy.clean import CleanOptions, clean_map, clean_map_file
+from mapkit.occupancy.degrade import slam_like
 from mapkit.occupancy.deskew import deskew
 from mapkit.occupancy.generate import generate_apartment
 from mapkit.occupancy.occmap import load_map, save_map
-from mapkit.recordings.bags import read_scans
+from mapkit.recordings.laserscans import read_scans
 from mapkit.recordings.simulate import SimulateOptions, simulate
 from mapkit.scans.scanner import ScannerModel, scanner_preset
 from mapkit.scans.synth import SynthOptions, synthesize
@@ -136,6 +143,53 @@ def test_ground_truth_follows_the_cleaned_maps_frame(tmp_path: Path) -> None:
     np.testing.assert_allclose(gb, truth_clean[:, :2], atol=1e-6)
 
 
+def test_clean_simulate_evaluate_on_a_tilted_map_gives_zero_error(tmp_path: Path) -> None:
+    """The README's chain: a tilted (GMapping-like) map, cleaned (deskewed), a drive simulated in
+    the cleaned map, evaluated in it with a perfect localizer: the ground truth must not be
+    carried into the cleaned frame a second time."""
+    tilted = slam_like(
+        generate_apartment(2, size_m=(8.0, 6.0), seed=0),
+        tilt_deg=4.0,
+        speckle_per_m2=0.0,
+        salt_per_m2=0.0,
+        window_fans=0,
+        seed=0,
+    )
+    src_yaml = save_map(tilted, tmp_path / "tilted.yaml")[0]
+    clean = clean_map_file(src_yaml, tmp_path / "tilted_clean.yaml")
+    assert abs(math.degrees(clean.result.T_clean_source.yaw_rad)) > 2
+    bag = tmp_path / "run.mcap"
+    res = simulate(load_map(clean.yaml_path), SCANNER, bag, SimulateOptions(n_scans=30, seed=2), threads=1)
+    truth = res.trajectory.T_map_base  # the cleaned map's frame: where the robot drove
+    lines: list[str] = []
+    out = tmp_path / "reports" / "tilted" / "auto"  # missing parents are made
+    evaluate_recording(
+        bag, Oracle(truth, (0.0, 0.0)), out, map_path=clean.yaml_path, progress=False, info=lines.append
+    )
+    rows = _rows(out)
+    np.testing.assert_allclose([float(r["error_m"]) for r in rows], 0.0, atol=1e-6)
+    gt = np.array([[float(r["gt_x_m"]), float(r["gt_y_m"]), float(r["gt_yaw_rad"])] for r in rows])
+    np.testing.assert_allclose(gt, truth, atol=1e-6)
+    frame = [line for line in lines if line.startswith("frame   ")]
+    assert frame == [
+        "frame   the recording says its ground truth is in the frame of tilted_clean.yaml, "
+        "the map's own: used as recorded"
+    ]
+    doc = json.loads((out / "summary.json").read_text())
+    assert doc["options"]["gt_in_resolved"] == "map"
+    # taken as the source map's frame (what evaluate assumed of every bag): carried twice, wrong
+    twice = tmp_path / "reports" / "tilted" / "source"
+    evaluate_recording(
+        bag,
+        Oracle(truth, (0.0, 0.0)),
+        twice,
+        map_path=clean.yaml_path,
+        options=EvaluateOptions(gt_in="source"),
+        progress=False,
+    )
+    assert np.mean([float(r["error_m"]) for r in _rows(twice)]) > 0.1
+
+
 def test_resampling_onto_the_models_beams() -> None:
     fine = ScannerModel.from_increment("fine", -math.pi, math.radians(0.5), 720, 0.1, 10.0)
     coarse = ScannerModel.from_increment("coarse", 0.0, math.radians(1.0), 360, 0.1, 10.0)
@@ -239,6 +293,16 @@ def test_command_line(world: dict[str, Path], tmp_path: Path, capsys: pytest.Cap
     assert evaluate_main(args) == 0
     text = capsys.readouterr().out
     assert "40 read, 40 localized" in text and "index.html" in text
+    # what it used, one line each
+    lines = text.splitlines()
+    assert f"map     {world['map']}" in lines
+    (truth,) = [line for line in lines if line.startswith("truth   ")]
+    assert truth.startswith("truth   /ground_truth (geometry_msgs/msg/PoseStamped) in map: pose of base_link")
+    said = "the recording says its ground truth is in the frame of apt.yaml, the map's own: used as recorded"
+    assert f"frame   {said}" in lines
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    assert f"device  {device}" in lines
+    assert json.loads((out / "summary.json").read_text())["options"]["device_resolved"] == device
     assert evaluate_main(args) == 2  # exists
     assert "already exists" in capsys.readouterr().err
     assert evaluate_main([*args, "--force"]) == 0
@@ -248,6 +312,9 @@ def test_command_line(world: dict[str, Path], tmp_path: Path, capsys: pytest.Cap
     assert evaluate_main(no_map) == 0
     assert json.loads((tmp_path / "rep2" / "summary.json").read_text())["inputs"]["map"]["path"] == str(
         world["map"]
+    )
+    assert (
+        f"map     {world['map']} (the map the model was trained on)" in capsys.readouterr().out.splitlines()
     )
     capsys.readouterr()
     assert (
@@ -275,3 +342,42 @@ def test_real_bad_bags(world: dict[str, Path], tmp_path: Path, rel: str, match: 
     path = shared_path(rel)
     with pytest.raises(MapkitError, match=match):
         evaluate_recording(path, world["model"], tmp_path / "r", map_path=world["map"], progress=False)
+
+
+def test_device_is_checked_first(
+    world: dict[str, Path],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert resolve_device("auto") == "cpu" and resolve_device("cpu") == "cpu"
+    with pytest.raises(UsageError, match="must be auto, cpu or cuda"):
+        resolve_device("tpu")
+    # before any work: the bag is not even there
+    with pytest.raises(UsageError, match=r"^CUDA is not available on this machine; use --device cpu$"):
+        evaluate_recording(
+            tmp_path / "missing.mcap",
+            world["model"],
+            tmp_path / "r",
+            map_path=world["map"],
+            options=EvaluateOptions(device="cuda"),
+            progress=False,
+        )
+    args = [str(world["bag"]), "--model", str(world["model"]), "-o", str(tmp_path / "r"), "--quiet"]
+    assert evaluate_main([*args, "--device", "cuda"]) == 2
+    assert (
+        capsys.readouterr().err
+        == "evaluate: error: CUDA is not available on this machine; use --device cpu\n"
+    )
+    assert not (tmp_path / "r").exists()
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert resolve_device("auto") == "cuda" and resolve_device("cuda") == "cuda"
+
+
+def test_report_below_a_file_is_refused_before_any_work(world: dict[str, Path], tmp_path: Path) -> None:
+    (tmp_path / "report").write_text("not a directory")
+    with pytest.raises(OutputExistsError, match=r"cannot make its directory, .*report is a file"):
+        evaluate_recording(
+            tmp_path / "missing.mcap", world["model"], tmp_path / "report" / "intel", map_path=world["map"]
+        )

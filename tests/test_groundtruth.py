@@ -2,30 +2,36 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from mapkit.errors import UsageError
 from mapkit.evaluate.groundtruth import (
     DEFAULT_MAX_DT_NS,
+    GT_IN,
     REASON_AFTER,
     REASON_BEFORE,
     REASON_GAP,
     REASON_OK,
     REASONS,
     associate,
+    ground_truth_frame,
     ground_truth_in_map,
     to_clean_frame,
 )
 from mapkit.geometry import Pose2D, se2_compose, se2_inverse, wrap_angle
-from mapkit.occupancy.clean import CleanOptions, clean_map
+from mapkit.occupancy.clean import CleanOptions, clean_map, clean_map_file
 from mapkit.occupancy.degrade import slam_like
 from mapkit.occupancy.generate import generate_apartment
-from mapkit.recordings.bags import Trajectory2D, read_ground_truth, read_scans
+from mapkit.occupancy.occmap import OccupancyMap, load_map, save_map
+from mapkit.recordings.laserscans import read_scans
 from mapkit.recordings.simulate import SimulateOptions, simulate
+from mapkit.recordings.trajectories import MapFrame, Trajectory2D, read_ground_truth
 from mapkit.scans.raycast import Raycaster
 from mapkit.scans.scanner import scanner_preset
 from tests.conftest import shared_path
@@ -176,3 +182,89 @@ def test_recording_in_a_tilted_map_lands_on_its_deskewed_map(tmp_path: Path) -> 
     assert np.median(np.abs(wrong - scans.ranges_m)) > 5 * np.median(diff)
     # a map that mapkit clean did not write: the poses stay as they are
     np.testing.assert_array_equal(ground_truth_in_map(a.xy_yaw, tilted), a.xy_yaw)
+
+
+# -- which frame the ground truth is in ------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def maps(tmp_path_factory: pytest.TempPathFactory) -> dict[str, OccupancyMap]:
+    """A tilted source map, two cleanings of it (deskewed, and only cropped), a copy of the first
+    under another name, and an unrelated map; all read from their YAML files."""
+    root = tmp_path_factory.mktemp("frames")
+    tilted = slam_like(generate_apartment(2, size_m=(6.0, 5.0), seed=1), tilt_deg=5.0, seed=0)
+    src = save_map(tilted, root / "tilted.yaml")[0]
+    a = clean_map_file(src, root / "a.yaml").yaml_path
+    b = clean_map_file(src, root / "b.yaml", options=CleanOptions(deskew=False)).yaml_path
+    copy = save_map(load_map(a), root / "copy_of_a.yaml")[0]
+    other = save_map(generate_apartment(2, size_m=(6.0, 5.0), seed=7), root / "other.yaml")[0]
+    return {k: load_map(v) for k, v in dict(src=src, a=a, b=b, copy=copy, other=other).items()}
+
+
+def _T(m: OccupancyMap) -> Pose2D:
+    return Pose2D.from_array(m.mapkit_meta["T_clean_source"])
+
+
+def test_ground_truth_frame_follows_what_the_recording_says(maps: dict[str, OccupancyMap]) -> None:
+    src, a, b = maps["src"], maps["a"], maps["b"]
+    T_a = _T(a)
+    assert abs(math.degrees(T_a.yaw_rad)) > 3 and abs(_T(b).yaw_rad) < 1e-12
+
+    def link(m: OccupancyMap, recorded: OccupancyMap | None, gt_in: str = "auto") -> tuple[str, NDArray, str]:
+        f = ground_truth_frame(m, None if recorded is None else MapFrame.of_map(recorded), gt_in)
+        return f.used, f.T_map_gt.as_array(), f.text
+
+    def close(x: NDArray, want: Pose2D) -> None:
+        np.testing.assert_allclose(x, want.as_array(), atol=1e-12)
+
+    # simulated in the cleaned map itself (or a copy of it): already in its frame
+    used, T, text = link(a, a)
+    assert used == "map" and "the map's own" in text
+    close(T, Pose2D())
+    close(link(a, maps["copy"])[1], Pose2D())
+    # simulated in the source map: carried with T_clean_source
+    used, T, text = link(a, src)
+    assert used == "source" and "tilted.yaml, the map" in text
+    close(T, T_a)
+    # simulated in the cleaned map, evaluated in its source, or in another cleaning of it
+    used, T, _ = link(src, a)
+    assert used == "recorded"
+    close(T, T_a.inverse())
+    close(link(b, a)[1], _T(b).compose(T_a.inverse()))
+    # a recording that does not say: the source map's frame, as before
+    used, T, text = link(a, None)
+    assert used == "source" and "does not say" in text and "--gt-in map" in text
+    close(T, T_a)
+    close(link(src, None)[1], Pose2D())
+    # --gt-in overrides the recording
+    close(link(a, a, "source")[1], T_a)
+    close(link(a, src, "map")[1], Pose2D())
+    assert "--gt-in map" in link(a, src, "map")[2]
+    assert set(GT_IN) == {"auto", "source", "map"}
+
+
+def test_ground_truth_frame_refuses_what_it_cannot_link(maps: dict[str, OccupancyMap]) -> None:
+    with pytest.raises(UsageError, match=r"neither .* pass --gt-in map or --gt-in source"):
+        ground_truth_frame(maps["a"], MapFrame.of_map(maps["other"]))
+    with pytest.raises(UsageError, match="--gt-in must be one of auto, source, map"):
+        ground_truth_frame(maps["a"], None, "clean")
+    # the same map edited after the recording: a different image, so not the source any more
+    edited = dataclasses.replace(MapFrame.of_map(maps["src"]), image_sha256="0" * 64)
+    with pytest.raises(UsageError, match="neither"):
+        ground_truth_frame(maps["a"], edited)
+
+
+def test_map_frame_record_round_trip(maps: dict[str, OccupancyMap]) -> None:
+    for m in maps.values():
+        f = MapFrame.of_map(m)
+        assert MapFrame.from_json(f.to_json()) == f
+    in_memory = MapFrame.of_map(generate_apartment(2, size_m=(6.0, 5.0), seed=1))
+    assert in_memory.yaml_path is None and in_memory.name == "a map not read from a file"
+    for bad in (
+        "not json",
+        "{}",
+        '{"grid_sha256": "x", "T_clean_source": [1, 2]}',
+        '{"grid_sha256": "x", "source": 3}',
+    ):
+        with pytest.raises(UsageError, match="not a map frame record"):
+            MapFrame.from_json(bad)

@@ -26,7 +26,11 @@ CORE = [
     "mapkit.cli.common",
     "mapkit.threads",
     "mapkit.scans.scanner",
-    "mapkit.recordings.bags",
+    "mapkit.recordings.bagfile",
+    "mapkit.recordings.tftree",
+    "mapkit.recordings.laserscans",
+    "mapkit.recordings.trajectories",
+    "mapkit.recordings.writer",
     "mapkit.scans.sampling",
     "mapkit.scans.effects",
     "mapkit.scans.raycast",
@@ -57,6 +61,7 @@ def test_core_module_imports_no_heavy_packages(module: str) -> None:
 def test_training_imports_no_rosbags_or_matplotlib() -> None:
     code = (
         "import sys, mapkit.train.loop, mapkit.train.infer, mapkit.train.export, mapkit.evaluate.report\n"
+        "import mapkit.evaluate.figures\n"
         "print(','.join(sorted(m for m in sys.modules if m.split('.')[0] in ('rosbags', 'matplotlib'))))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

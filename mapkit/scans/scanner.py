@@ -20,7 +20,7 @@ Conventions
   :meth:`ScannerModel.encode_no_return` writes synthetic ranges the same way.
 
 This module is core: numpy only. Reading a model from a recorded bag lives in
-:mod:`mapkit.recordings.bags` (``scanner_from_bag``). Presets and their datasheet sources are listed
+:mod:`mapkit.recordings.laserscans` (``scanner_from_bag``). Presets and their datasheet sources are listed
 in ``docs/scanners.md``.
 """
 
@@ -61,7 +61,7 @@ class ScannerModel:
 
     Build one from a preset (:func:`scanner_preset`), from a LaserScan's fields
     (:meth:`from_increment`), from an explicit list of angles, or from a bag
-    (``mapkit.recordings.bags.scanner_from_bag``). Invalid values raise :class:`UsageError`.
+    (``mapkit.recordings.laserscans.scanner_from_bag``). Invalid values raise :class:`UsageError`.
     """
 
     name: str
