@@ -22,14 +22,39 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_text",
     "check_writable",
+    "make_parent_dirs",
     "sha256_file",
 ]
 
 
 def check_writable(path: Path, *, force: bool) -> None:
-    """Raise :class:`OutputExistsError` if ``path`` exists and ``force`` is not set."""
+    """Raise :class:`OutputExistsError` if ``path`` exists and ``force`` is not set, or if a
+    file stands where one of its missing parent directories would be made."""
     if path.exists() and not force:
         raise OutputExistsError(f"{path}: already exists (use --force to overwrite)")
+    _check_parents(Path(path))
+
+
+def _check_parents(path: Path) -> None:
+    """The nearest existing ancestor of ``path`` must be a directory (the rest can be made)."""
+    for ancestor in path.parents:
+        if ancestor.exists():
+            if not ancestor.is_dir():
+                raise OutputExistsError(f"{path}: cannot make its directory, {ancestor} is a file")
+            return
+
+
+def make_parent_dirs(path: Path) -> None:
+    """Create the missing parent directories of the output ``path`` (as ``mkdir -p`` would).
+
+    Raises :class:`OutputExistsError` (one line) when something in the way is not a directory.
+    """
+    path = Path(path)
+    _check_parents(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise OutputExistsError(f"{path}: cannot make directory {path.parent} ({err.strerror})") from None
 
 
 def _default_mode(*, directory: bool = False) -> int:
@@ -43,11 +68,11 @@ def _default_mode(*, directory: bool = False) -> int:
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file and a rename.
 
-    The file gets the usual permissions (0o666 minus the umask), not mkstemp's 0o600.
+    Missing parent directories are created (:func:`make_parent_dirs`). The file gets the
+    usual permissions (0o666 minus the umask), not mkstemp's 0o600.
     """
     path = Path(path)
-    if not path.parent.is_dir():
-        raise OutputExistsError(f"{path}: directory {path.parent} does not exist")
+    make_parent_dirs(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
@@ -71,14 +96,14 @@ def atomic_write_text(path: Path, text: str) -> None:
 def atomic_directory(path: Path, *, force: bool) -> Iterator[Path]:
     """Build a directory under a temporary name and rename it to ``path`` when the block ends.
 
-    Yields the temporary directory to fill. If the block raises (or the process is killed),
-    ``path`` is left as it was and the temporary directory, whose name starts with a dot
-    and ends in ``.partial``, is removed (or, after a kill, stays clearly unfinished).
+    Yields the temporary directory to fill (missing parents of ``path`` are created first).
+    If the block raises (or the process is killed), ``path`` is left as it was and the
+    temporary directory, whose name starts with a dot and ends in ``.partial``, is removed
+    (or, after a kill, stays clearly unfinished).
     """
     path = Path(path)
     check_writable(path, force=force)
-    if not path.parent.is_dir():
-        raise OutputExistsError(f"{path}: directory {path.parent} does not exist")
+    make_parent_dirs(path)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
     try:
         os.chmod(tmp, _default_mode(directory=True))  # mkdtemp makes it 0o700

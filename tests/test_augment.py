@@ -124,5 +124,7 @@ def test_train_command_takes_the_augmentation_options(
     cfg = load_checkpoint(out)["train_config"]
     assert cfg["fresh_poses"] is True and cfg["batch_size"] == 64
     assert cfg["augment"]["noise_sigma_m"] == 0.02 and cfg["augment"]["obstacle_fraction"] == 0.25
-    assert main([*args[:-2], "--aug-dropout", "2", "--force"]) == 2
-    assert "probability" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as info:  # argparse refuses the value
+        main([*args[:-2], "--aug-dropout", "2", "--force"])
+    assert info.value.code == 2
+    assert "argument --aug-dropout: must be a number in [0, 1]" in capsys.readouterr().err

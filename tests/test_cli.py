@@ -81,8 +81,8 @@ def test_clean_refuses_existing_output_and_input(
     [
         (["clean", "missing.yaml"], "no such file"),
         (["clean", "messy.yaml", "--close", "1,2,3"], "x1,y1,x2,y2"),
-        (["clean", "messy.yaml", "--door-width", "-1"], "door_width_m must be >= 0"),
-        (["clean", "messy.yaml", "-o", "nodir/out.yaml"], "does not exist"),
+        (["clean", "messy.yaml", "--door-width", "-1"], "argument --door-width: must be a number >= 0"),
+        (["clean", "messy.yaml", "-o", "messy.yaml/out.yaml"], "messy.yaml is a file"),
         (["clean", "messy.yaml", "-o", "out.png"], ".yaml suffix"),
         (["clean", "messy.yaml", "--doors-file", "missing_doors.yaml"], "cannot read door segments"),
         (["clean", "messy.yaml", "--bogus"], "unrecognized arguments"),
@@ -106,6 +106,122 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(
         rc = int(exit_.code or 0)
     one_line_error(capsys, rc, needle)
     assert sorted(p.name for p in messy_map.parent.iterdir()) == before
+
+
+# Every numeric option of every command goes through one of mapkit.cli.common's argparse
+# types: a bad value is one line and exit 2 before any work, never a traceback.
+BAD_NUMBERS = [
+    *(
+        ["synth", *a]
+        for a in (
+            ["--n", "0"],
+            ["--n", "1.5"],
+            ["--seed", "-1"],
+            ["--threads", "0"],
+            ["--beams", "0"],
+            ["--fov-deg", "400"],
+            ["--range-min", "-1"],
+            ["--range-max", "0"],
+            ["--clearance", "-0.1"],
+            ["--grid-step", "0"],
+            ["--val-fraction", "1"],
+            ["--split-block", "0"],
+            ["--noise-sigma", "-1"],
+            ["--noise-rel", "nan"],
+            ["--dropout", "1.5"],
+            ["--spurious", "-0.1"],
+            ["--quantization", "-1"],
+            ["--obstacles", "2"],
+        )
+    ),
+    *(
+        ["simulate", *a]
+        for a in (
+            ["--threads", "0"],
+            ["--seed", "-2"],
+            ["--duration", "0"],
+            ["--scans", "0"],
+            ["--rate", "inf"],
+            ["--speed", "-1"],
+            ["--clearance", "0"],
+            ["--people", "-1"],
+            ["--boxes", "x"],
+            ["--dropout", "2"],
+            ["--beams", "-3"],
+            ["--range-max", "nan"],
+        )
+    ),
+    *(
+        ["train", *a]
+        for a in (
+            ["--epochs", "0"],
+            ["--time-budget-min", "0"],
+            ["--seed", "-1"],
+            ["--threads", "0"],
+            ["--batch-size", "0"],
+            ["--lr", "-1"],
+            ["--aug-noise-sigma", "-1"],
+            ["--aug-dropout", "2"],
+            ["--aug-spurious", "-1"],
+            ["--aug-obstacles", "1.1"],
+            ["--blocks-per-stage", "0"],
+            ["--filters", "8,0"],
+        )
+    ),
+    *(
+        ["generate", *a]
+        for a in (
+            ["--rooms", "0"],
+            ["--seed", "-1"],
+            ["--resolution", "0"],
+            ["--wall-thickness", "-1"],
+            ["--door-width", "nan"],
+            ["--size", "0x5"],
+        )
+    ),
+    *(
+        ["clean", "messy.yaml", *a]
+        for a in (
+            ["--speck-area", "-1"],
+            ["--hole-area", "x"],
+            ["--leak-width", "-1"],
+            ["--min-region-area", "-1"],
+            ["--thicken", "-1"],
+            ["--crop-margin", "-1"],
+            ["--deskew-deg", "inf"],
+        )
+    ),
+]
+
+
+@pytest.mark.parametrize("args", BAD_NUMBERS, ids=lambda a: " ".join(a))
+def test_bad_numbers_are_one_line_exit_2_in_every_command(
+    messy_map: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], args: list[str]
+) -> None:
+    monkeypatch.chdir(messy_map.parent)
+    before = sorted(p.name for p in messy_map.parent.iterdir())
+    try:
+        rc = main([*args, "-o", "out.yaml"] if args[0] in ("generate", "clean") else args)
+    except SystemExit as exit_:  # argparse refuses the value
+        rc = int(exit_.code or 0)
+    option = next(a for a in args if a.startswith("--"))
+    one_line_error(capsys, rc, f"argument {option}:", repr(args[args.index(option) + 1]))
+    assert sorted(p.name for p in messy_map.parent.iterdir()) == before
+
+
+def test_outputs_get_their_missing_parent_directories(
+    messy_map: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``-o a/b`` works on a fresh tree, as the README's ``mapkit synth ... -o data/run`` does."""
+    monkeypatch.chdir(messy_map.parent)
+    assert main(["synth", "--n", "20", "--threads", "1", "--quiet", "-o", "data/run"]) == 0
+    assert (messy_map.parent / "data" / "run" / "meta.json").is_file()
+    assert main(["generate", "--rooms", "2", "--size", "8x6", "-o", "maps/new/g.yaml"]) == 0
+    assert (messy_map.parent / "maps" / "new" / "g.pgm").is_file()
+    assert main(["clean", "messy.yaml", "-o", "cleaned/a/c.yaml"]) == 0
+    names = sorted(p.name for p in (messy_map.parent / "cleaned" / "a").iterdir())
+    assert names == ["c.json", "c.pgm", "c.yaml", "c_before_after.png"]
+    capsys.readouterr()
 
 
 def test_map_without_free_space_writes_nothing(

@@ -108,6 +108,8 @@ def test_cli_export(
     assert main(["export", str(ckpt), "-o", "m.onnx"]) == 2
     assert "already exists" in capsys.readouterr().err
     assert main(["export", str(ckpt), "-o", "m.onnx", "--force"]) == 0
+    assert main(["export", str(ckpt), "-o", "deploy/v1/m.onnx"]) == 0  # missing parents are made
+    assert (tmp_path / "deploy" / "v1" / "m.onnx").is_file()
     (tmp_path / "mapkit.yaml").write_text(f"model: {ckpt}\n")
     assert main(["export", "-o", "w.onnx"]) == 0
     assert (tmp_path / "w.onnx").is_file()

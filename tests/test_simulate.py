@@ -13,8 +13,9 @@ from mapkit.errors import OutputExistsError, UsageError
 from mapkit.geometry import Pose2D, se2_compose, wrap_angle
 from mapkit.occupancy.generate import bundled_map_path
 from mapkit.occupancy.occmap import OccupancyMap, load_map
-from mapkit.recordings.bags import read_ground_truth, read_pose_topic, read_scans, read_tf_trajectory
+from mapkit.recordings.laserscans import read_scans
 from mapkit.recordings.simulate import DEFAULT_START_NS, SimulateOptions, plan_trajectory, simulate
+from mapkit.recordings.trajectories import read_ground_truth, read_pose_topic, read_tf_trajectory
 from mapkit.scans.effects import SensorEffects
 from mapkit.scans.raycast import Raycaster
 from mapkit.scans.sampling import clearance_ok
@@ -198,6 +199,13 @@ def test_output_is_atomic_and_not_overwritten(apartment: OccupancyMap, tmp_path:
     assert len(read_scans(out)) == 5
 
 
+def test_missing_parent_directories_are_made(apartment: OccupancyMap, tmp_path: Path) -> None:
+    out = tmp_path / "runs" / "today" / "a.mcap"
+    simulate(apartment, MOUNTED, out, SimulateOptions(n_scans=5), threads=1)
+    assert len(read_scans(out)) == 5
+    assert sorted(p.name for p in out.parent.iterdir()) == ["a.mcap"]
+
+
 def test_scanner_without_even_beams_is_refused(apartment: OccupancyMap, tmp_path: Path) -> None:
     odd = ScannerModel("odd", (0.0, 0.1, 0.3), 0.1, 5.0)
     with pytest.raises(UsageError, match="evenly spaced"):
@@ -235,16 +243,18 @@ def test_cli_writes_a_recording(
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--scans", "0"], "the number of scans must be a positive whole number"),
+        (["--scans", "0"], "argument --scans: must be a whole number >= 1, got '0'"),
         (["-o", "run.bag"], r"run.bag: the recording is a bare MCAP file"),
         (["--map", "nope.yaml"], "nope.yaml"),
-        (["--start", "x"], "--start expects X,Y"),
+        (["--start", "x"], "argument --start: expected X,Y"),
+        (["--start", "1,nan"], "argument --start: expected X,Y"),
         (["--start", "100,100"], r"start \(100, 100\) m is not in a free cell"),
-        (["--speed", "-1"], "speed"),
+        (["--speed", "-1"], "argument --speed: must be a number > 0"),
+        (["--threads", "0"], "argument --threads: must be a whole number >= 1"),
         (["--scanner", "nope"], "unknown scanner preset 'nope'"),
         (["--scanner-from", "missing.mcap"], "bag not found"),
         (["--scans", "5", "--duration", "3"], "not allowed with argument"),
-        (["--scans", "five"], "invalid int value"),
+        (["--scans", "five"], "argument --scans: expected a whole number, got 'five'"),
     ],
 )
 def test_cli_bad_input_is_one_line(

@@ -90,6 +90,38 @@ def test_streams_in_chunks(tmp_path: Path, apartment: OccupancyMap, monkeypatch:
     assert np.isclose(a.ranges_m, b.ranges_m, atol=0.2, equal_nan=True).mean() > 0.8
 
 
+def test_scan_maker_is_the_one_way_scans_are_made(
+    tmp_path: Path, apartment: OccupancyMap, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """synth, simulate (with its standing obstacles) and training's fresh epochs share ScanMaker."""
+    from mapkit.recordings.simulate import SimulateOptions, simulate
+    from mapkit.scans.effects import SensorEffects
+    from mapkit.train.augment import Augmenter
+
+    scanner = scanner_preset("lds-01")
+    calls: list[tuple[int, bool, bool]] = []
+    original = synth_mod.ScanMaker.scans_at
+
+    def spy(self, T_map_laser, rng, **k):  # type: ignore[no-untyped-def]
+        calls.append((len(T_map_laser), k.get("static_obstacles") is not None, k.get("encode", True)))
+        return original(self, T_map_laser, rng, **k)
+
+    monkeypatch.setattr(synth_mod.ScanMaker, "scans_at", spy)
+    ds = synthesize(apartment, scanner, tmp_path / "ds", SynthOptions(n=30), threads=1)
+    sim = simulate(apartment, scanner, tmp_path / "r.mcap", SimulateOptions(n_scans=10, people=2), threads=1)
+    assert sim.obstacles_placed > 0
+    aug = Augmenter.for_dataset(open_dataset(ds.path), SensorEffects(), fresh=True, split="random")
+    aug.fresh_epoch(20, np.random.default_rng(0))
+    assert calls == [(30, False, True), (10, True, True), (20, False, False)]
+    # raw scans (+inf no returns) encode to exactly what a dataset stores
+    maker = synth_mod.ScanMaker(apartment, scanner, threads=1)
+    from mapkit.geometry import se2_compose
+
+    laser = se2_compose(open_dataset(ds.path).poses, scanner.T_base_laser.as_array())
+    raw = original(maker, laser, np.random.default_rng(0), encode=False)
+    np.testing.assert_array_equal(scanner.encode_no_return(raw), open_dataset(ds.path).ranges_m)
+
+
 def test_memory_does_not_grow_with_n(
     tmp_path: Path, apartment: OccupancyMap, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -180,14 +212,46 @@ def test_cli_bad_input(
     needle: str,
 ) -> None:
     monkeypatch.chdir(tmp_path)
-    one_line(capsys, main([*args, "--quiet"]), needle)
+    try:
+        rc = main([*args, "--quiet"])
+    except SystemExit as exit_:  # argparse refuses the value
+        rc = int(exit_.code or 0)
+    one_line(capsys, rc, needle)
     assert list(tmp_path.iterdir()) == []
 
 
-def test_cli_refuses_existing_dataset(
+def test_cli_refuses_existing_dataset_before_any_work(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     monkeypatch.chdir(tmp_path)
     assert main(["synth", "--n", "20", "--quiet"]) == 0
     capsys.readouterr()
-    one_line(capsys, main(["synth", "--n", "20", "--quiet"]), "already exists")
+    before = (tmp_path / "dataset" / "ranges.npy").stat().st_mtime_ns
+
+    def no_work(*a: object, **k: object) -> None:
+        raise AssertionError("synth sampled poses for an output it refuses")
+
+    monkeypatch.setattr(synth_mod, "sample_poses", no_work)
+    # with the progress bar on: the refusal is the only thing on stderr (no "synth: 0%|")
+    one_line(capsys, main(["synth", "--n", "2000000"]), "already exists")
+    assert (tmp_path / "dataset" / "ranges.npy").stat().st_mtime_ns == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dataset", "mapkit.yaml"]
+
+
+def test_library_refuses_existing_output_before_any_work(
+    tmp_path: Path, apartment: OccupancyMap, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    (tmp_path / "ds").mkdir()
+    calls: list[int] = []
+    monkeypatch.setattr(synth_mod, "sample_poses", lambda *a, **k: calls.append(0))
+    with pytest.raises(OutputExistsError, match="already exists"):
+        synthesize(
+            apartment, scanner_preset("paper"), tmp_path / "ds", SynthOptions(n=20), progress=calls.append
+        )
+    assert calls == []
+
+
+def test_missing_parent_directories_are_made(tmp_path: Path, apartment: OccupancyMap) -> None:
+    res = synthesize(apartment, scanner_preset("paper"), tmp_path / "data" / "run", SynthOptions(n=20))
+    assert open_dataset(res.path).n == 20
+    assert [p.name for p in (tmp_path / "data").iterdir()] == ["run"]  # no partial directory left

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from mapkit.cli import main
-from mapkit.errors import DatasetError
+from mapkit.errors import DatasetError, OutputExistsError
 from mapkit.occupancy.generate import generate_apartment
 from mapkit.occupancy.occmap import load_map, save_map
 from mapkit.scans.dataset import open_dataset
@@ -139,8 +139,50 @@ def test_cli_train(
     assert "model: m.pt" in (tmp_path / "mapkit.yaml").read_text()
     assert main(["train", *args]) == 2
     assert "already exists" in capsys.readouterr().err
+    # --resume reads the last checkpoint once (its config is printed and trained from)
+    reads: list[str] = []
+    real_load = torch.load
+
+    def counting_load(f, *a, **k):  # type: ignore[no-untyped-def]
+        reads.append(Path(f).name)
+        return real_load(f, *a, **k)
+
+    monkeypatch.setattr(torch, "load", counting_load)
     assert main(["train", *common, "--epochs", "2", "--resume"]) == 0
+    monkeypatch.undo()
+    assert reads.count("m.last.pt") == 1, reads
     assert load_checkpoint(tmp_path / "m.last.pt")["epoch"] == 2
+    # --threads 0 is refused by argparse, as every bad number of every command
+    with pytest.raises(SystemExit) as info:
+        main(["train", *common, "--threads", "0"])
+    assert info.value.code == 2
+    assert "argument --threads: must be a whole number >= 1" in capsys.readouterr().err
+
+
+def test_library_refuses_an_existing_checkpoint_without_force(
+    small_dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out = tmp_path / "runs" / "a" / "m.pt"  # missing parent directories are made
+    cfg = TrainConfig(**{**TINY.__dict__, "epochs": 1})
+    train(small_dataset, out, cfg, progress=False)
+    stamps = {p.name: p.stat().st_mtime_ns for p in out.parent.iterdir()}
+    assert {"m.pt", "m.last.pt", "m.history.json"} <= set(stamps)
+    import mapkit.train.loop as loop_mod
+
+    real_open = loop_mod.open_dataset
+    opened: list[object] = []
+    monkeypatch.setattr(loop_mod, "open_dataset", lambda p: opened.append(p) or real_open(p))
+    with pytest.raises(OutputExistsError, match=r"m\.pt: already exists .*--force"):
+        train(small_dataset, out, cfg, progress=False)
+    assert opened == []  # refused before any work
+    assert {p.name: p.stat().st_mtime_ns for p in out.parent.iterdir()} == stamps
+    out.unlink()  # the .last.pt alone is a run too
+    with pytest.raises(OutputExistsError):
+        train(small_dataset, out, cfg, progress=False)
+    assert train(small_dataset, out, cfg, force=True, progress=False).epochs == 1
+    # resuming writes over the run's own files without force
+    cfg2 = TrainConfig(**{**TINY.__dict__, "epochs": 2})
+    assert train(small_dataset, out, cfg2, resume=True, progress=False).epochs == 2
 
 
 def test_paper_preset_trains_the_papers_exact_network(small_dataset: Path, tmp_path: Path) -> None:

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,9 +32,9 @@ from mapkit.geometry import se2_compose
 from mapkit.occupancy.occmap import OccupancyMap, load_map
 from mapkit.scans.dataset import Dataset
 from mapkit.scans.effects import SensorEffects, apply_effects
-from mapkit.scans.raycast import Raycaster
 from mapkit.scans.sampling import sample_poses, spatial_block_ids
 from mapkit.scans.scanner import ScannerModel
+from mapkit.scans.synth import ScanMaker
 
 __all__ = ["Augmenter", "decode_no_return", "load_dataset_map"]
 
@@ -79,7 +79,7 @@ class Augmenter:
     region: NDArray[np.bool_] | None = None  # the dataset's sampling region, when it had one
     val_blocks: NDArray[np.int64] | None = None  # spatial split: held-out block ids
     block_m: float = 2.0
-    _caster: Raycaster | None = None
+    _maker: ScanMaker | None = None
 
     @classmethod
     def for_dataset(cls, ds: Dataset, effects: SensorEffects, *, fresh: bool, split: str) -> Augmenter:
@@ -105,20 +105,12 @@ class Augmenter:
         r = decode_no_return(ranges_m, self.scanner)
         if self.effects.is_noop():
             return r
-        return self._effects_at(r, se2_compose(poses, self.scanner.T_base_laser.as_array()), rng)
-
-    def _effects_at(
-        self, ranges_m: NDArray[np.float32], laser: NDArray[np.float64], rng: np.random.Generator
-    ) -> NDArray[np.float32]:
-        """:func:`mapkit.scans.effects.apply_effects` for scans taken at laser poses ``(n, 3)``: the
-        effects, then the scanner's range limits (``+inf`` outside them)."""
         # apply_effects needs a map only for unmapped obstacles
-        m = self.map if self.map is not None else _NO_MAP
         return apply_effects(
-            ranges_m,
-            laser,
+            r,
+            se2_compose(poses, self.scanner.T_base_laser.as_array()),
             self.scanner.angles_array(),
-            m,
+            self.map if self.map is not None else _NO_MAP,
             self.effects,
             rng,
             range_min_m=self.scanner.range_min_m,
@@ -156,11 +148,11 @@ class Augmenter:
             raise DatasetError("fresh poses: the training blocks of the spatial split hold too little space")
         poses = np.concatenate(kept)
         laser = se2_compose(poses, self.scanner.T_base_laser.as_array())
-        if self._caster is None:
-            self._caster = Raycaster(self.map, unknown=str(opts.get("unknown", "occupied")))  # type: ignore[arg-type]
-        raw = self._caster.cast(laser, self.scanner.angles_array(), self.scanner.range_max_m, threads=1)
-        raw = self._effects_at(raw, laser, rng)  # with no effects on, only the range limits
-        return raw, poses
+        if self._maker is None:
+            unknown: Literal["occupied", "free"] = "free" if opts.get("unknown") == "free" else "occupied"
+            self._maker = ScanMaker(self.map, self.scanner, self.effects, unknown=unknown, threads=1)
+        # +inf no returns; with no effects on, only the range limits
+        return self._maker.scans_at(laser, rng, encode=False), poses
 
 
 class _NoMap:

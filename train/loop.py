@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from mapkit.errors import UsageError
+from mapkit.errors import OutputExistsError, UsageError
 from mapkit.fileio import atomic_write_text
 from mapkit.scans.dataset import open_dataset
 from mapkit.scans.effects import SensorEffects
@@ -50,6 +50,7 @@ __all__ = [
     "UNLIMITED_EPOCHS",
     "TrainConfig",
     "TrainResult",
+    "check_outputs",
     "history_path",
     "last_path",
     "lr_at",
@@ -270,19 +271,37 @@ def _dist_from_env(device_name: str) -> _Dist:
     return _Dist(rank, world, local_rank, local_world, owns)
 
 
+def check_outputs(out_path: str | Path, *, resume: bool, force: bool) -> None:
+    """Refuse a run before any work: a new run whose checkpoint (``out_path`` or its
+    ``.last.pt``) exists, unless ``force`` (:class:`OutputExistsError`); a resumed run with no
+    ``.last.pt`` to continue (:class:`UsageError`). A resumed run writes over its own files."""
+    out = Path(out_path)
+    last = last_path(out)
+    if resume:
+        if not last.exists():
+            raise UsageError(f"--resume: {last} does not exist (nothing to resume)")
+    elif (out.exists() or last.exists()) and not force:
+        raise OutputExistsError(f"{out}: already exists (use --force to overwrite or --resume to continue)")
+
+
 def train(
     dataset_dir: str | Path,
     out_path: str | Path,
     config: TrainConfig | None = None,
     *,
     resume: bool = False,
+    checkpoint: dict[str, Any] | None = None,
+    force: bool = False,
     progress: bool = True,
 ) -> TrainResult:
     """Train a PoseNet on a `mapkit synth` dataset; see the module docstring for the files.
 
-    With ``resume=True`` the run continues from ``out_path.with_suffix(".last.pt")`` with the
-    checkpoint's training config (``epochs``, ``time_budget_min``, ``device`` and ``threads``
-    of ``config`` replace the saved ones when ``config`` is given).
+    A new run refuses an existing ``out_path`` (or its ``.last.pt``) unless ``force``
+    (:func:`check_outputs`, before any work). With ``resume=True`` the run continues from
+    ``out_path.with_suffix(".last.pt")`` with the checkpoint's training config (``epochs``,
+    ``time_budget_min``, ``device`` and ``threads`` of ``config`` replace the saved ones when
+    ``config`` is given); a caller that has read that checkpoint already (to show its config)
+    passes it as ``checkpoint`` so that it is read once.
 
     Under ``torchrun`` (``WORLD_SIZE`` > 1) every process trains a DistributedDataParallel
     replica on its share of each batch (``batch_size`` stays the global batch; each of the
@@ -292,7 +311,12 @@ def train(
     from mapkit.threads import choose_threads
 
     out_path = Path(out_path)
-    ckpt: dict[str, Any] | None = load_checkpoint(last_path(out_path)) if resume else None
+    if checkpoint is not None and not resume:
+        raise UsageError("train(checkpoint=...) is the run to resume: pass resume=True with it")
+    check_outputs(out_path, resume=resume, force=force)
+    ckpt: dict[str, Any] | None = None
+    if resume:
+        ckpt = checkpoint if checkpoint is not None else load_checkpoint(last_path(out_path))
     cfg = resolve_config(config, ckpt)
     cfg.validate()
     dist_info = _dist_from_env(cfg.device)

@@ -4,20 +4,19 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from mapkit.cli.common import (
     Parser,
+    finite_float,
     given_or_recorded,
     help_formatter,
+    non_negative_float,
     say,
 )
 from mapkit.errors import UsageError
 
-if TYPE_CHECKING:
-    pass
-
 __all__ = ["add_parser"]
+
 
 def _cmd_clean(args: argparse.Namespace) -> int:
     from mapkit.occupancy.clean import CleanOptions, clean_map_file, load_segments, parse_segment
@@ -115,7 +114,12 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         formatter_class=help_formatter(),
     )
     p.add_argument("map", nargs="?", type=Path, help="input map YAML (default: the map in mapkit.yaml)")
-    p.add_argument("-o", "--output", type=Path, help="output map YAML (default: <input>_clean.yaml)")
+    p.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        help="output map YAML, made with its missing parent directories (default: <input>_clean.yaml)",
+    )
     p.add_argument("--report", type=Path, help="JSON report (default: <output>.json)")
     p.add_argument("--picture", type=Path, help="before/after PNG (default: <output>_before_after.png)")
     p.add_argument("--force", action="store_true", help="overwrite existing outputs (never the input)")
@@ -131,14 +135,14 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
     g.add_argument("--no-denoise", action="store_true", help="keep specks, holes and salt")
     g.add_argument(
         "--speck-area",
-        type=float,
+        type=non_negative_float,
         default=d.speck_area_m2,
         metavar="M2",
         help="occupied specks smaller than this are removed (m², default %(default)s)",
     )
     g.add_argument(
         "--hole-area",
-        type=float,
+        type=non_negative_float,
         default=d.hole_area_m2,
         metavar="M2",
         help="holes/islands smaller than this are filled (m², default %(default)s)",
@@ -160,7 +164,7 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
     g.add_argument("--no-close-doorways", action="store_true", help="do not close doorways automatically")
     g.add_argument(
         "--door-width",
-        type=float,
+        type=non_negative_float,
         default=d.door_width_m,
         metavar="M",
         help="wall gaps narrower than this are doorways (m, default %(default)s)",
@@ -174,7 +178,7 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
     g.add_argument("--no-deskew", action="store_true", help="keep the map's rotation")
     g.add_argument(
         "--deskew-deg",
-        type=float,
+        type=finite_float,
         metavar="DEG",
         help="remove this wall angle instead of estimating it (degrees, map frame)",
     )
@@ -182,14 +186,14 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
     g.add_argument("--no-leaks", action="store_true", help="keep free space outside the building")
     g.add_argument(
         "--leak-width",
-        type=float,
+        type=non_negative_float,
         default=d.leak_width_m,
         metavar="M",
         help="free passages narrower than this that lead outside are leaks (m, default %(default)s)",
     )
     g.add_argument(
         "--min-region-area",
-        type=float,
+        type=non_negative_float,
         default=d.min_region_area_m2,
         metavar="M2",
         help="smaller free regions (other than the largest) are dropped (m², default %(default)s)",
@@ -197,7 +201,7 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
     g = p.add_argument_group("walls and extent")
     g.add_argument(
         "--thicken",
-        type=float,
+        type=non_negative_float,
         default=d.thicken_m,
         metavar="M",
         help="grow walls by this much (m, default %(default)s = off)",
@@ -205,11 +209,9 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
     g.add_argument("--no-crop", action="store_true", help="keep the full image extent")
     g.add_argument(
         "--crop-margin",
-        type=float,
+        type=non_negative_float,
         default=d.crop_margin_m,
         metavar="M",
         help="margin around the content when cropping (m, default %(default)s)",
     )
     p.set_defaults(func=_cmd_clean)
-
-

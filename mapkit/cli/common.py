@@ -1,5 +1,6 @@
 """What every ``mapkit`` command shares: the one-line-error parser, printing, the workspace
-fallback for paths, and the scanner and sensor-effect options of ``synth`` and ``simulate``."""
+fallback for paths, the argparse types of numeric options, and the scanner and sensor-effect
+options of ``synth`` and ``simulate``."""
 
 from __future__ import annotations
 
@@ -49,6 +50,99 @@ def given_or_recorded(given: Path | None, entries: tuple[str, ...], what: str, u
     raise UsageError(f"no {what} given and none recorded in mapkit.yaml: {usage}")
 
 
+def map_or_default(given: Path | None) -> Path:
+    """The map of ``synth`` and ``simulate``: ``given``, else the cleaned map in mapkit.yaml,
+    else the bundled apartment."""
+    if given is not None:
+        return given
+    from mapkit.occupancy.generate import bundled_map_path
+    from mapkit.workspace import load_workspace
+
+    return load_workspace().clean_map or bundled_map_path("apartment")
+
+
+# ------------------------------------------------------------------ numeric option types
+# Every numeric option of every command is parsed by one of these: a bad value is one
+# argparse line ("argument --threads: must be a whole number >= 1, got '0'") and exit 2,
+# before any work. The library still checks what it is given (its callers are not all CLIs).
+
+
+def _whole(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+
+
+def _real(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return v
+
+
+def positive_int(text: str) -> int:
+    """A whole number >= 1 (counts: scans, beams, epochs, threads, batch sizes...)."""
+    v = _whole(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text!r}")
+    return v
+
+
+def non_negative_int(text: str) -> int:
+    """A whole number >= 0 (seeds, counts that may be zero)."""
+    v = _whole(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text!r}")
+    return v
+
+
+def finite_float(text: str) -> float:
+    """Any finite number (angles that may be negative)."""
+    return _real(text)
+
+
+def positive_float(text: str) -> float:
+    """A finite number > 0 (durations, rates, speeds, steps, resolutions, widths...)."""
+    v = _real(text)
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}")
+    return v
+
+
+def non_negative_float(text: str) -> float:
+    """A finite number >= 0 (clearances, noise sigmas, areas, margins; 0 = off)."""
+    v = _real(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}")
+    return v
+
+
+def fraction(text: str) -> float:
+    """A probability or share in [0, 1]."""
+    v = _real(text)
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be a number in [0, 1], got {text!r}")
+    return v
+
+
+def open_fraction(text: str) -> float:
+    """A share strictly between 0 and 1 (both parts of a split non-empty)."""
+    v = _real(text)
+    if not 0.0 < v < 1.0:
+        raise argparse.ArgumentTypeError(f"must be a number in (0, 1), got {text!r}")
+    return v
+
+
+def fov_deg(text: str) -> float:
+    """A field of view in degrees, in (0, 360]."""
+    v = _real(text)
+    if not 0.0 < v <= 360.0:
+        raise argparse.ArgumentTypeError(f"must be a number of degrees in (0, 360], got {text!r}")
+    return v
 
 
 def parse_polygon(text: str) -> list[tuple[float, float]]:
@@ -65,19 +159,15 @@ def scanner_from_args(args: argparse.Namespace) -> ScannerModelT:
     from mapkit.scans.scanner import ScannerModel, scanner_preset
 
     if args.scanner_from is not None:
-        from mapkit.recordings.bags import scanner_from_bag
+        from mapkit.recordings.laserscans import scanner_from_bag
 
         base = scanner_from_bag(args.scanner_from, args.scan_topic)
     else:
         base = scanner_preset(args.scanner)
     if args.beams is None and args.fov_deg is None and args.range_min is None and args.range_max is None:
         return base
-    beams = args.beams if args.beams is not None else base.beam_count
-    fov = math.radians(args.fov_deg) if args.fov_deg is not None else base.fov_rad
-    if beams < 1:
-        raise UsageError(f"--beams must be at least 1, got {beams}")
-    if not 0 < fov <= 2 * math.pi + 1e-9:
-        raise UsageError(f"--fov-deg must lie in (0, 360], got {math.degrees(fov):g}")
+    beams = args.beams if args.beams is not None else base.beam_count  # both >= 1
+    fov = math.radians(args.fov_deg) if args.fov_deg is not None else base.fov_rad  # (0, 2 pi]
     # fov = beams * increment (each beam covers one increment); a full circle keeps the preset's
     # first beam, a partial one is centred on the heading
     increment = fov / beams
@@ -99,22 +189,70 @@ def scanner_from_args(args: argparse.Namespace) -> ScannerModelT:
     )
 
 
+def add_scanner_options(p: argparse.ArgumentParser) -> None:
+    """The scanner options that ``mapkit synth`` and ``mapkit simulate`` share (one group);
+    :func:`scanner_from_args` reads them."""
+    from mapkit.scans.scanner import preset_names
+
+    g = p.add_argument_group("scanner")
+    src = g.add_mutually_exclusive_group()
+    src.add_argument(
+        "--scanner",
+        default="paper",
+        metavar="PRESET",
+        help=f"a preset: {', '.join(preset_names())} (default %(default)s)",
+    )
+    src.add_argument(
+        "--scanner-from",
+        type=Path,
+        metavar="BAG",
+        help="the model (and mount) of the first sensor_msgs/LaserScan in a recorded bag "
+        "(.bag, .mcap, ROS 2 dir)",
+    )
+    g.add_argument("--scan-topic", help="LaserScan topic for --scanner-from (default: the only one)")
+    g.add_argument("--beams", type=positive_int, metavar="N", help="override the beam count")
+    g.add_argument(
+        "--fov-deg", type=fov_deg, metavar="DEG", help="override the field of view (centred on the heading)"
+    )
+    g.add_argument("--range-min", type=non_negative_float, metavar="M", help="override the minimum range")
+    g.add_argument("--range-max", type=positive_float, metavar="M", help="override the maximum range")
+
+
 def add_effect_options(g: argparse._ArgumentGroup, obstacles_help: str) -> None:
     """The sensor-effect options that ``mapkit synth`` and ``mapkit simulate`` share."""
-    g.add_argument("--noise-sigma", type=float, default=0.0, metavar="M", help="Gaussian range noise sigma")
     g.add_argument(
-        "--noise-rel", type=float, default=0.0, metavar="F", help="range noise sigma proportional to range"
+        "--noise-sigma", type=non_negative_float, default=0.0, metavar="M", help="Gaussian range noise sigma"
     )
     g.add_argument(
-        "--dropout", type=float, default=0.0, metavar="P", help="probability that a beam returns nothing"
+        "--noise-rel",
+        type=non_negative_float,
+        default=0.0,
+        metavar="F",
+        help="range noise sigma proportional to range",
     )
     g.add_argument(
-        "--spurious", type=float, default=0.0, metavar="P", help="probability of a spurious short return"
+        "--dropout", type=fraction, default=0.0, metavar="P", help="probability that a beam returns nothing"
     )
     g.add_argument(
-        "--quantization", type=float, default=0.0, metavar="M", help="round ranges to multiples of this"
+        "--spurious", type=fraction, default=0.0, metavar="P", help="probability of a spurious short return"
     )
-    g.add_argument("--obstacles", type=float, default=0.0, metavar="F", help=obstacles_help)
+    g.add_argument(
+        "--quantization",
+        type=non_negative_float,
+        default=0.0,
+        metavar="M",
+        help="round ranges to multiples of this",
+    )
+    g.add_argument("--obstacles", type=fraction, default=0.0, metavar="F", help=obstacles_help)
+
+
+def add_run_options(p: argparse.ArgumentParser, threads_help: str) -> None:
+    """``--seed``, ``--threads`` and ``--quiet``, as every command that computes has them."""
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default %(default)s)")
+    p.add_argument(
+        "--threads", type=positive_int, metavar="N", help=f"{threads_help} (default: the idle cores)"
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def effects_from_args(args: argparse.Namespace) -> SensorEffects:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from mapkit.cli.common import (
     Parser,
@@ -13,10 +12,8 @@ from mapkit.cli.common import (
     say,
 )
 
-if TYPE_CHECKING:
-    pass
-
 __all__ = ["add_parser"]
+
 
 def _cmd_export(args: argparse.Namespace) -> int:
     from mapkit.train.export import export_onnx
@@ -49,5 +46,3 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
     )
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
     p.set_defaults(func=_cmd_export)
-
-

@@ -4,26 +4,26 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from mapkit.cli.common import (
     Parser,
     help_formatter,
+    non_negative_int,
+    positive_float,
+    positive_int,
     say,
 )
 
-if TYPE_CHECKING:
-    pass
-
 __all__ = ["add_parser"]
+
 
 def _parse_size(text: str) -> tuple[float, float]:
     parts = text.lower().replace(" ", "").split("x")
     try:
-        w, h = (float(v) for v in parts)
-    except ValueError:
+        w, h = (positive_float(v) for v in parts)
+    except (ValueError, argparse.ArgumentTypeError):
         raise argparse.ArgumentTypeError(
-            f"expected WIDTHxHEIGHT in metres, e.g. 12x16, got {text!r}"
+            f"expected WIDTHxHEIGHT in metres (both > 0), e.g. 12x16, got {text!r}"
         ) from None
     return w, h
 
@@ -68,8 +68,8 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         "  mapkit generate --rooms 3 --resolution 0.025 -o fine.yaml",
         formatter_class=help_formatter(),
     )
-    p.add_argument("--rooms", type=int, default=5, help="number of rooms (default %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
+    p.add_argument("--rooms", type=positive_int, default=5, help="number of rooms (default %(default)s)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default %(default)s)")
     p.add_argument(
         "--size",
         type=_parse_size,
@@ -78,22 +78,28 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         help="apartment size in metres (default 12x16)",
     )
     p.add_argument(
-        "--resolution", type=float, default=0.05, metavar="M", help="m per pixel (default %(default)s)"
+        "--resolution",
+        type=positive_float,
+        default=0.05,
+        metavar="M",
+        help="m per pixel (default %(default)s)",
     )
     p.add_argument(
         "--wall-thickness",
-        type=float,
+        type=positive_float,
         default=0.1,
         metavar="M",
         help="wall thickness (default %(default)s m)",
     )
     p.add_argument(
-        "--door-width", type=float, default=0.9, metavar="M", help="doorway width (default %(default)s m)"
+        "--door-width",
+        type=positive_float,
+        default=0.9,
+        metavar="M",
+        help="doorway width (default %(default)s m)",
     )
     p.add_argument(
         "-o", "--output", type=Path, default=Path("apartment.yaml"), help="output YAML (default %(default)s)"
     )
     p.add_argument("--force", action="store_true", help="overwrite existing files")
     p.set_defaults(func=_cmd_generate)
-
-

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from mapkit.cli.common import (
     Parser,
@@ -13,10 +12,8 @@ from mapkit.cli.common import (
     say,
 )
 
-if TYPE_CHECKING:
-    pass
-
 __all__ = ["add_parser"]
+
 
 def _cmd_info(args: argparse.Namespace) -> int:
     from mapkit.occupancy.info import map_info
@@ -40,5 +37,3 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
     )
     p.add_argument("map", nargs="?", type=Path, help="map YAML (default: the cleaned map in mapkit.yaml)")
     p.set_defaults(func=_cmd_info)
-
-

@@ -5,28 +5,36 @@ from __future__ import annotations
 import argparse
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING, NoReturn
+from typing import NoReturn
 
 from mapkit.cli.common import (
     Parser,
     add_effect_options,
+    add_run_options,
+    add_scanner_options,
     effects_from_args,
+    finite_float,
     help_formatter,
+    map_or_default,
+    non_negative_int,
+    positive_float,
+    positive_int,
     say,
     scanner_from_args,
 )
 from mapkit.errors import UsageError
 
-if TYPE_CHECKING:
-    pass
-
 __all__ = ["add_parser"]
 
+
 def parse_xy(text: str) -> tuple[float, float]:
+    """argparse type of ``--start``: ``"X,Y"`` in metres -> ``(x_m, y_m)``."""
     try:
-        x, y = (float(v) for v in text.replace(" ", "").split(","))
-    except ValueError:
-        raise UsageError(f"--start expects X,Y in metres (map frame), e.g. 2.5,3.0, got {text!r}") from None
+        x, y = (finite_float(v) for v in text.replace(" ", "").split(","))
+    except (ValueError, argparse.ArgumentTypeError):
+        raise argparse.ArgumentTypeError(
+            f"expected X,Y in metres (map frame), e.g. 2.5,3.0, got {text!r}"
+        ) from None
     return x, y
 
 
@@ -34,19 +42,14 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from mapkit.fileio import check_writable
-    from mapkit.occupancy.generate import bundled_map_path
     from mapkit.occupancy.occmap import load_map
     from mapkit.recordings.simulate import SimulateOptions, simulate
-    from mapkit.workspace import load_workspace
 
     out: Path = args.output
     if out.suffix != ".mcap":
         raise UsageError(f"{out}: the recording is a bare MCAP file; name it *.mcap")
     check_writable(out, force=args.force)
-    map_path = args.map
-    if map_path is None:
-        ws = load_workspace()
-        map_path = ws.clean_map or bundled_map_path("apartment")
+    map_path = map_or_default(args.map)
     scanner = scanner_from_args(args)
     effects = effects_from_args(args)
     options = SimulateOptions(
@@ -56,7 +59,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         speed_m_s=args.speed,
         clearance_m=args.clearance,
         unknown=args.unknown,
-        start_xy=parse_xy(args.start) if args.start is not None else None,
+        start_xy=args.start,
         people=args.people,
         boxes=args.boxes,
         effects=effects,
@@ -127,56 +130,40 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         "-o", "--output", type=Path, default=Path("run.mcap"), help="output .mcap file (default %(default)s)"
     )
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
-    p.add_argument("--threads", type=int, help="raycasting threads (default: the idle cores)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    g = p.add_argument_group("scanner")
-    src = g.add_mutually_exclusive_group()
-    src.add_argument(
-        "--scanner",
-        default="paper",
-        metavar="PRESET",
-        help="a preset: paper, lds-01, rplidar-a1, rplidar-a2, hokuyo-utm-30lx, sick-lms200, sick-lms291 "
-        "(default %(default)s)",
-    )
-    src.add_argument(
-        "--scanner-from",
-        type=Path,
-        metavar="BAG",
-        help="the model (and mount) of the first sensor_msgs/LaserScan in a recorded bag (.bag, .mcap, ROS 2 dir)",
-    )
-    g.add_argument("--scan-topic", help="LaserScan topic for --scanner-from (default: the only one)")
-    g.add_argument("--beams", type=int, help="override the beam count")
-    g.add_argument(
-        "--fov-deg", type=float, help="override the field of view (degrees, centred on the heading)"
-    )
-    g.add_argument("--range-min", type=float, metavar="M", help="override the minimum range")
-    g.add_argument("--range-max", type=float, metavar="M", help="override the maximum range")
+    add_run_options(p, "raycasting threads")
+    add_scanner_options(p)
     g = p.add_argument_group("the drive")
     when = g.add_mutually_exclusive_group()
     when.add_argument(
         "--duration",
-        type=float,
+        type=positive_float,
         default=60.0,
         metavar="S",
         help="length of the recording (default %(default)s s)",
     )
-    when.add_argument("--scans", type=int, metavar="N", help="number of scans (instead of --duration)")
-    g.add_argument(
-        "--rate", type=float, default=10.0, metavar="HZ", help="scan rate (default %(default)s Hz)"
+    when.add_argument(
+        "--scans", type=positive_int, metavar="N", help="number of scans (instead of --duration)"
     )
     g.add_argument(
-        "--speed", type=float, default=0.5, metavar="M_S", help="driving speed (default %(default)s m/s)"
+        "--rate", type=positive_float, default=10.0, metavar="HZ", help="scan rate (default %(default)s Hz)"
+    )
+    g.add_argument(
+        "--speed",
+        type=positive_float,
+        default=0.5,
+        metavar="M_S",
+        help="driving speed (default %(default)s m/s)",
     )
     g.add_argument(
         "--clearance",
-        type=float,
+        type=positive_float,
         default=0.3,
         metavar="M",
         help="the robot never comes closer to a wall or unknown cell (default %(default)s m)",
     )
     g.add_argument(
         "--start",
+        type=parse_xy,
         metavar="X,Y",
         help="start here (map frame, metres; default: a random spot of the largest free region)",
     )
@@ -188,11 +175,17 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         g, "fraction of scans with random unmapped people and boxes near the robot (as in synth)"
     )
     g.add_argument(
-        "--people", type=int, default=0, metavar="N", help="people standing near the route for the whole run"
+        "--people",
+        type=non_negative_int,
+        default=0,
+        metavar="N",
+        help="people standing near the route for the whole run",
     )
     g.add_argument(
-        "--boxes", type=int, default=0, metavar="N", help="boxes standing near the route for the whole run"
+        "--boxes",
+        type=non_negative_int,
+        default=0,
+        metavar="N",
+        help="boxes standing near the route for the whole run",
     )
     p.set_defaults(func=_cmd_simulate)
-
-

@@ -5,36 +5,38 @@ from __future__ import annotations
 import argparse
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from mapkit.cli.common import (
     Parser,
     add_effect_options,
+    add_run_options,
+    add_scanner_options,
     effects_from_args,
     help_formatter,
+    map_or_default,
+    non_negative_float,
+    open_fraction,
     parse_polygon,
+    positive_float,
+    positive_int,
     say,
     scanner_from_args,
 )
 
-if TYPE_CHECKING:
-    pass
-
 __all__ = ["add_parser"]
+
 
 def _cmd_synth(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from mapkit.occupancy.generate import bundled_map_path
+    from mapkit.fileio import check_writable
     from mapkit.occupancy.occmap import load_map
     from mapkit.scans.sampling import region_mask_from_image, region_mask_from_polygon
     from mapkit.scans.synth import SynthOptions, synthesize
-    from mapkit.workspace import load_workspace, record
+    from mapkit.workspace import record
 
-    map_path = args.map
-    if map_path is None:
-        ws = load_workspace()
-        map_path = ws.clean_map or bundled_map_path("apartment")
+    check_writable(args.output, force=args.force)  # before any work
+    map_path = map_or_default(args.map)
     scanner = scanner_from_args(args)
     effects = effects_from_args(args)
     options = SynthOptions(
@@ -108,36 +110,17 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         type=Path,
         help="map YAML (default: the cleaned map in mapkit.yaml, else the bundled apartment)",
     )
-    p.add_argument("--n", type=int, default=50_000, help="number of scans (default %(default)s)")
+    p.add_argument("--n", type=positive_int, default=50_000, help="number of scans (default %(default)s)")
     p.add_argument(
-        "-o", "--output", type=Path, default=Path("dataset"), help="output directory (default %(default)s)"
+        "-o",
+        "--output",
+        type=Path,
+        default=Path("dataset"),
+        help="output directory, made with its missing parents (default %(default)s)",
     )
     p.add_argument("--force", action="store_true", help="replace an existing output directory")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
-    p.add_argument("--threads", type=int, help="raycasting threads (default: the idle cores)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    g = p.add_argument_group("scanner")
-    src = g.add_mutually_exclusive_group()
-    src.add_argument(
-        "--scanner",
-        default="paper",
-        metavar="PRESET",
-        help="a preset: paper, rplidar-a1, rplidar-a2, hokuyo-utm-30lx, sick-lms200, sick-lms291 "
-        "(default %(default)s)",
-    )
-    src.add_argument(
-        "--scanner-from",
-        type=Path,
-        metavar="BAG",
-        help="the model of the first sensor_msgs/LaserScan in a recorded bag (.bag, .mcap, ROS 2 dir)",
-    )
-    g.add_argument("--scan-topic", help="LaserScan topic for --scanner-from (default: the only one)")
-    g.add_argument("--beams", type=int, help="override the beam count")
-    g.add_argument(
-        "--fov-deg", type=float, help="override the field of view (degrees, centred on the heading)"
-    )
-    g.add_argument("--range-min", type=float, metavar="M", help="override the minimum range")
-    g.add_argument("--range-max", type=float, metavar="M", help="override the maximum range")
+    add_run_options(p, "raycasting threads")
+    add_scanner_options(p)
     g = p.add_argument_group("poses and splits")
     g.add_argument(
         "--heading",
@@ -148,7 +131,7 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
     )
     g.add_argument(
         "--clearance",
-        type=float,
+        type=non_negative_float,
         default=0.2,
         metavar="M",
         help="minimum distance to walls (default %(default)s m)",
@@ -163,17 +146,21 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         "--region-mask", type=Path, metavar="PNG", help="sample only where this map-sized image is non-zero"
     )
     g.add_argument(
-        "--grid-step", type=float, metavar="M", help="poses on a regular grid of this step instead of random"
+        "--grid-step",
+        type=positive_float,
+        metavar="M",
+        help="poses on a regular grid of this step instead of random",
     )
     g.add_argument(
         "--val-fraction",
-        type=float,
+        type=open_fraction,
         default=0.2,
+        metavar="F",
         help="validation share of both splits (default %(default)s)",
     )
     g.add_argument(
         "--split-block",
-        type=float,
+        type=positive_float,
         default=2.0,
         metavar="M",
         help="block size of the spatially disjoint split (default %(default)s m)",
@@ -181,5 +168,3 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
     g = p.add_argument_group("sensor effects (all off by default)")
     add_effect_options(g, "fraction of scans with unmapped people and boxes near the robot")
     p.set_defaults(func=_cmd_synth)
-
-

@@ -11,8 +11,13 @@ from typing import TYPE_CHECKING
 from mapkit.cli import common
 from mapkit.cli.common import (
     Parser,
+    add_run_options,
+    fraction,
     given_or_recorded,
     help_formatter,
+    non_negative_float,
+    positive_float,
+    positive_int,
 )
 from mapkit.errors import UsageError
 
@@ -21,17 +26,15 @@ if TYPE_CHECKING:
 
 __all__ = ["add_parser"]
 
-def int_tuple(option: str, text: str | None) -> tuple[int, ...] | None:
-    """``"16,32,64"`` -> ``(16, 32, 64)``; a clear error for anything else."""
-    if text is None:
-        return None
+
+def int_tuple(text: str) -> tuple[int, ...]:
+    """argparse type: ``"16,32,64"`` -> ``(16, 32, 64)``, each a whole number >= 1."""
     try:
-        values = tuple(int(v) for v in text.split(","))
-    except ValueError:
-        raise UsageError(f"{option} must be whole numbers separated by commas, got {text!r}") from None
-    if not values or min(values) < 1:
-        raise UsageError(f"{option} must be positive whole numbers, got {text!r}")
-    return values
+        return tuple(positive_int(v) for v in text.split(","))
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(
+            f"must be whole numbers >= 1 separated by commas, got {text!r}"
+        ) from None
 
 
 def _train_effects(args: argparse.Namespace) -> SensorEffects | None:
@@ -50,20 +53,21 @@ def _train_effects(args: argparse.Namespace) -> SensorEffects | None:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from mapkit.threads import choose_threads
-    from mapkit.train.loop import UNLIMITED_EPOCHS, TrainConfig, last_path, train
+    from mapkit.train.loop import (
+        UNLIMITED_EPOCHS,
+        TrainConfig,
+        check_outputs,
+        last_path,
+        resolve_config,
+        train,
+    )
     from mapkit.workspace import record
 
     dataset = given_or_recorded(args.dataset, ("dataset",), "dataset", "mapkit train DATASET -o model.pt")
     out: Path = args.output
     if args.resume and args.force:
         raise UsageError("--resume and --force do not go together (--force starts over)")
-    if args.resume:
-        if not last_path(out).exists():
-            raise UsageError(f"--resume: {last_path(out)} does not exist (nothing to resume)")
-    elif (out.exists() or last_path(out).exists()) and not args.force:
-        raise UsageError(f"{out}: already exists (use --force to overwrite or --resume to continue)")
-    if args.threads is not None and args.threads < 1:
-        raise UsageError(f"--threads must be >= 1, got {args.threads}")
+    check_outputs(out, resume=args.resume, force=args.force)
     config = TrainConfig.preset_config(
         args.preset,
         epochs=args.epochs,
@@ -76,16 +80,18 @@ def _cmd_train(args: argparse.Namespace) -> int:
         lr=args.lr,
         precision=args.precision,
         arch=args.arch,
-        filters=int_tuple("--filters", args.filters),
+        filters=args.filters,
         blocks_per_stage=args.blocks_per_stage,
         fresh_poses=True if args.fresh_poses else None,
         augment=_train_effects(args),
     )
-    if args.resume:  # the saved config wins; epochs, budget, device and threads may change
+    ckpt = None
+    if args.resume:  # read once: its config is shown here and train() continues from it
         from mapkit.train.checkpoint import load_checkpoint
-        from mapkit.train.loop import resolve_config
 
-        config = resolve_config(config, load_checkpoint(last_path(out)))
+        ckpt = load_checkpoint(last_path(out))
+    # a resumed run keeps the saved config; epochs, budget, device and threads may change
+    config = resolve_config(config, ckpt)
     rank0 = int(os.environ.get("RANK", "0")) == 0  # under torchrun only rank 0 talks
     say = common.say if rank0 else (lambda _msg: None)
     say(f"dataset {dataset}")
@@ -103,7 +109,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
         say(
             f"data    {'fresh poses every epoch' if config.fresh_poses else 'stored scans'}; effects {fx or 'none'}"
         )
-    res = train(dataset, out, config, resume=args.resume, progress=not args.quiet and rank0)
+    res = train(
+        dataset,
+        out,
+        config,
+        resume=args.resume,
+        checkpoint=ckpt,
+        force=args.force,
+        progress=not args.quiet and rank0,
+    )
     f = res.final
     say(
         f"trained {res.epochs} epochs ({res.stopped}) in {res.seconds:.1f} s, {res.samples_per_s:.0f} samples/s; "
@@ -148,14 +162,21 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         help="fast: AdamW, batch 128, one-cycle, a smaller network (default); paper: the paper's recipe "
         "(Adam lr 1e-3, batch 50, MSE, 500 epochs)",
     )
-    p.add_argument("--epochs", type=int, help="number of epochs (default: the preset's)")
-    p.add_argument("--time-budget-min", type=float, metavar="M", help="stop after M minutes of training")
+    p.add_argument(
+        "--epochs", type=positive_int, metavar="N", help="number of epochs (default: the preset's)"
+    )
+    p.add_argument(
+        "--time-budget-min", type=positive_float, metavar="M", help="stop after M minutes of training"
+    )
     p.add_argument("--split", choices=["random", "spatial"], default="random", help="validation split")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto", help="default %(default)s")
-    p.add_argument("--threads", type=int, help="torch CPU threads (default: the idle cores)")
-    p.add_argument("--batch-size", type=int, metavar="N", help="global batch size (default: the preset's)")
-    p.add_argument("--lr", type=float, metavar="LR", help="(peak) learning rate (default: the preset's)")
+    add_run_options(p, "torch CPU threads")
+    p.add_argument(
+        "--batch-size", type=positive_int, metavar="N", help="global batch size (default: the preset's)"
+    )
+    p.add_argument(
+        "--lr", type=positive_float, metavar="LR", help="(peak) learning rate (default: the preset's)"
+    )
     p.add_argument(
         "--precision",
         choices=["auto", "fp32", "bf16"],
@@ -167,19 +188,26 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         action="store_true",
         help="new training poses every epoch, raycast in the dataset's map",
     )
-    aug.add_argument("--aug-noise-sigma", type=float, metavar="M", help="Gaussian range noise on every batch")
-    aug.add_argument("--aug-dropout", type=float, metavar="P", help="probability that a beam returns nothing")
-    aug.add_argument("--aug-spurious", type=float, metavar="P", help="probability of a spurious short return")
     aug.add_argument(
-        "--aug-obstacles", type=float, metavar="F", help="fraction of scans with unmapped people and boxes"
+        "--aug-noise-sigma", type=non_negative_float, metavar="M", help="Gaussian range noise on every batch"
+    )
+    aug.add_argument(
+        "--aug-dropout", type=fraction, metavar="P", help="probability that a beam returns nothing"
+    )
+    aug.add_argument(
+        "--aug-spurious", type=fraction, metavar="P", help="probability of a spurious short return"
+    )
+    aug.add_argument(
+        "--aug-obstacles", type=fraction, metavar="F", help="fraction of scans with unmapped people and boxes"
     )
     net = p.add_argument_group("network (default: the preset's)")
     net.add_argument("--arch", choices=["resnet", "shallow"], help="the paper's resnet or its shallow model")
-    net.add_argument("--filters", metavar="W,W,W", help="stage widths, e.g. 16,32,64 (shallow: one width)")
-    net.add_argument("--blocks-per-stage", type=int, metavar="N", help="resnet blocks per stage (paper: 3)")
+    net.add_argument(
+        "--filters", type=int_tuple, metavar="W,W,W", help="stage widths, e.g. 16,32,64 (shallow: one width)"
+    )
+    net.add_argument(
+        "--blocks-per-stage", type=positive_int, metavar="N", help="resnet blocks per stage (paper: 3)"
+    )
     p.add_argument("--resume", action="store_true", help="continue from the .last.pt checkpoint")
     p.add_argument("--force", action="store_true", help="overwrite an existing checkpoint")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_train)
-
-

@@ -299,9 +299,7 @@ def clean_map_file(
     for p in (out_yaml, out_image, rep_path, pic_path):
         if p.resolve() in inputs:
             raise OutputExistsError(f"{p}: refusing to write over the input map")
-        check_writable(p, force=force)
-        if not p.parent.is_dir():
-            raise OutputExistsError(f"{p}: directory {p.parent} does not exist")
+        check_writable(p, force=force)  # missing parent directories are made as it is written
     result = clean_map(source, options)
     meta = dict(result.cleaned.mapkit_meta)
     meta["source_sha256"] = sha256_file(image_path_of(src_yaml))

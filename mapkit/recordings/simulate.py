@@ -15,13 +15,14 @@
    that the lateral acceleration stays below ``max_lateral_accel_m_s2``; it is sampled at
    ``rate_hz``. The heading follows the direction of motion, smoothed, so turns are smooth.
    Every sampled position is checked exactly against the clearance.
-4. **Scans**: raycast from ``T_map_base * T_base_laser`` with :class:`mapkit.scans.raycast.Raycaster`
-   for the scanner model, optional unmapped people and boxes standing in the map for the
-   whole run (``people``, ``boxes``: placed in free space near the route, never on it) and the
-   sensor effects of :class:`mapkit.scans.effects.SensorEffects` (noise, dropouts, spurious returns,
-   quantization, and per-scan random obstacles with ``obstacle_fraction``, as ``mapkit synth``
-   applies them), then written by :func:`mapkit.recordings.bags.write_recording`: ``/scan``,
-   ``/ground_truth`` (the base pose in the map frame), ``/tf`` and ``/tf_static``.
+4. **Scans**: :meth:`mapkit.scans.synth.ScanMaker.scans_at` (as in ``mapkit synth``) raycasts
+   from ``T_map_base * T_base_laser`` for the scanner model, with optional unmapped people and
+   boxes standing in the map for the whole run (``people``, ``boxes``: placed in free space
+   near the route, never on it) and the sensor effects of
+   :class:`mapkit.scans.effects.SensorEffects` (noise, dropouts, spurious returns, quantization,
+   and per-scan random obstacles with ``obstacle_fraction``), then written by
+   :func:`mapkit.recordings.writer.write_recording`: ``/scan``, ``/ground_truth`` (the base
+   pose in the map frame), ``/tf`` and ``/tf_static``.
 """
 
 from __future__ import annotations
@@ -46,8 +47,6 @@ from mapkit.scans.effects import (
     PERSON_RADIUS_RANGE_M,
     SensorEffects,
     UnmappedObstacles,
-    apply_effects,
-    obstacle_ranges,
 )
 from mapkit.scans.sampling import clearance_ok, reachable_free_mask
 from mapkit.scans.scanner import ScannerModel
@@ -520,28 +519,25 @@ def simulate(
     """Drive through ``m`` and record a bare MCAP file at ``out_path`` (see the module docstring).
 
     The beams are the scanner's as a LaserScan stores them
-    (:func:`mapkit.recordings.bags.laserscan_geometry`), so the model read back from the file casts
+    (:func:`mapkit.recordings.writer.laserscan_geometry`), so the model read back from the file casts
     the same rays. ``progress(stage, done, total)`` is called with stage ``"raycast"`` and
     ``"write"`` as scans are done. The output is refused when it exists and ``force`` is
-    not set (checked before any work).
+    not set (checked before any work); missing parent directories are created.
     """
-    from mapkit.fileio import check_writable
-    from mapkit.recordings.bags import RecordingFrames, laserscan_geometry, write_recording
-    from mapkit.scans.raycast import Raycaster
+    from mapkit.fileio import check_writable, make_parent_dirs
+    from mapkit.recordings.writer import RecordingFrames, laserscan_geometry, write_recording
+    from mapkit.scans.synth import ScanMaker
 
     opts = options or SimulateOptions()
     out = Path(out_path)
     if out.suffix != ".mcap":
         raise UsageError(f"{out}: a recording is a bare MCAP file; name it *.mcap")
     check_writable(out, force=force)
-    if not out.parent.is_dir():
-        raise UsageError(f"{out}: directory {out.parent} does not exist")
     t0 = time.perf_counter()
     model = laserscan_geometry(scanner)
     traj = plan_trajectory(m, opts, _rng(opts.seed, _STREAM_ROUTE))
     n = traj.T_map_base.shape[0]
     laser = se2_compose(traj.T_map_base, model.T_base_laser.as_array())
-    angles = model.angles_array()
     placed = unplaced = 0
     statics: tuple[NDArray[np.float64], ...] | None = None
     if opts.people or opts.boxes:
@@ -552,28 +548,18 @@ def simulate(
         placed = int(found[1].size + found[3].shape[0])
         if placed:
             statics = tuple(found)
-    caster = Raycaster(m, unknown=opts.unknown)
+    maker = ScanMaker(m, model, opts.effects, unknown=opts.unknown, threads=threads)
     ranges = np.empty((n, model.beam_count), dtype=np.float32)
     for chunk, start in enumerate(range(0, n, CHUNK_SCANS)):
         stop = min(n, start + CHUNK_SCANS)
-        raw = caster.cast(laser[start:stop], angles, model.range_max_m, threads=threads)
-        if statics is not None:
-            hit = obstacle_ranges(_obstacle_set(stop - start, *statics), laser[start:stop], angles)
-            raw = np.minimum(raw, hit).astype(np.float32)
-        if not opts.effects.is_noop():
-            raw = apply_effects(
-                raw,
-                laser[start:stop],
-                angles,
-                m,
-                opts.effects,
-                _rng(opts.seed, _STREAM_EFFECTS, chunk),
-                range_min_m=model.range_min_m,
-                range_max_m=model.range_max_m,
-            )
-        ranges[start:stop] = model.encode_no_return(raw)
+        ranges[start:stop] = maker.scans_at(
+            laser[start:stop],
+            _rng(opts.seed, _STREAM_EFFECTS, chunk),
+            static_obstacles=_obstacle_set(stop - start, *statics) if statics is not None else None,
+        )
         if progress is not None:
             progress("raycast", stop, n)
+    make_parent_dirs(out)  # -o runs/a.mcap: runs/ appears once there is something to write
 
     def wrote(done: int) -> None:
         if progress is not None:
@@ -594,6 +580,7 @@ def simulate(
     write_recording(
         out,
         custom_data={"mapkit.recordings.simulate": json.dumps(about, sort_keys=True)},
+        ground_truth_map=m,  # states the map frame of /ground_truth (mapkit.map_frame)
         stamp_ns=traj.stamp_ns,
         ranges_m=ranges,
         T_map_base=traj.T_map_base,

@@ -6,6 +6,11 @@ floats), then scans are raycast, given their sensor effects and written into a m
 is in memory whatever N is. Randomness comes from one seed split into independent streams
 (sampling, splits, and one stream per chunk for sensor effects), so the same map, options and
 seed give a byte-identical ``ranges.npy`` whatever the thread count.
+
+:class:`ScanMaker` is the one place where a chunk of scans is made from laser poses
+(raycast, unmapped obstacles, sensor effects, the scanner's encoding); ``synthesize``,
+:func:`mapkit.recordings.simulate.simulate` and training's fresh epochs
+(:mod:`mapkit.train.augment`) all call its :meth:`ScanMaker.scans_at`.
 """
 
 from __future__ import annotations
@@ -22,16 +27,16 @@ from numpy.typing import NDArray
 
 from mapkit import __version__
 from mapkit.errors import UsageError
-from mapkit.fileio import atomic_directory, sha256_file
+from mapkit.fileio import atomic_directory, check_writable, sha256_file
 from mapkit.geometry import se2_compose
 from mapkit.occupancy.occmap import OccupancyMap, image_path_of
 from mapkit.scans.dataset import FORMAT, FORMAT_VERSION
-from mapkit.scans.effects import SensorEffects, apply_effects
+from mapkit.scans.effects import SensorEffects, UnmappedObstacles, apply_effects, obstacle_ranges
 from mapkit.scans.raycast import Raycaster
 from mapkit.scans.sampling import sample_poses, split_random, split_spatial
 from mapkit.scans.scanner import ScannerModel
 
-__all__ = ["CHUNK_SCANS", "SynthOptions", "SynthResult", "grid_sha256", "synthesize"]
+__all__ = ["CHUNK_SCANS", "ScanMaker", "SynthOptions", "SynthResult", "grid_sha256", "synthesize"]
 
 #: Scans raycast and written per chunk (about 6 M rays at 360 beams).
 CHUNK_SCANS = 16384
@@ -90,6 +95,78 @@ class SynthResult:
     meta: dict[str, Any]
 
 
+class ScanMaker:
+    """Scans of one scanner in one map, a chunk of laser poses at a time.
+
+    :meth:`scans_at` raycasts the poses, lets unmapped obstacles that stand in every scan
+    (``static_obstacles``, :func:`mapkit.recordings.simulate.simulate`'s people and boxes) hide
+    the walls behind them, applies the sensor effects and encodes the result the way the
+    scanner's driver does. The raycaster (its lookup table) is built once, here.
+
+    Args:
+        m: the map.
+        scanner: the scanner model: beam angles, range limits, no-return encoding.
+        effects: the sensor effects (default: none).
+        unknown: whether unknown cells block rays (see :class:`~mapkit.scans.raycast.Raycaster`).
+        threads: raycasting threads (``None``: :func:`mapkit.threads.choose_threads`).
+    """
+
+    def __init__(
+        self,
+        m: OccupancyMap,
+        scanner: ScannerModel,
+        effects: SensorEffects | None = None,
+        *,
+        unknown: Literal["occupied", "free"] = "occupied",
+        threads: int | None = None,
+    ) -> None:
+        self.map = m
+        self.scanner = scanner
+        self.effects = effects if effects is not None else SensorEffects()
+        self.threads = threads
+        self.angles_rad = scanner.angles_array()
+        self.caster = Raycaster(m, unknown=unknown)
+        self.cast_seconds = 0.0
+        """Time spent raycasting so far (effects and encoding not included), seconds."""
+
+    def scans_at(
+        self,
+        T_map_laser: NDArray[np.float64],
+        rng: np.random.Generator,
+        *,
+        static_obstacles: UnmappedObstacles | None = None,
+        encode: bool = True,
+    ) -> NDArray[np.float32]:
+        """``(n, B)`` float32 scans taken at laser poses ``T_map_laser`` ``(n, 3)``.
+
+        ``rng`` draws the sensor effects (untouched when they are all off).
+        ``static_obstacles`` holds ``n`` scans' worth of unmapped obstacles. With ``encode``
+        a no return is written as the scanner writes it (:meth:`ScannerModel.encode_no_return`,
+        what a dataset or a bag stores); without it, as ``+inf`` with the range limits
+        applied (what training consumes).
+        """
+        sc = self.scanner
+        tc = time.perf_counter()
+        raw = self.caster.cast(T_map_laser, self.angles_rad, sc.range_max_m, threads=self.threads)
+        self.cast_seconds += time.perf_counter() - tc
+        if static_obstacles is not None:
+            hit = obstacle_ranges(static_obstacles, T_map_laser, self.angles_rad)
+            raw = np.minimum(raw, hit).astype(np.float32)
+        # encode_no_return applies the range limits itself; raw scans get them from apply_effects
+        if not encode or not self.effects.is_noop():
+            raw = apply_effects(
+                raw,
+                T_map_laser,
+                self.angles_rad,
+                self.map,
+                self.effects,
+                rng,
+                range_min_m=sc.range_min_m,
+                range_max_m=sc.range_max_m,
+            )
+        return sc.encode_no_return(raw) if encode else raw
+
+
 def _rng(seed: int, stream: int, *extra: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(stream, *extra)))
 
@@ -113,6 +190,7 @@ def synthesize(
     """
     from mapkit.scans.preview import dataset_preview_png
 
+    check_writable(Path(out_dir), force=force)  # refuse an existing output before any work
     opts = options or SynthOptions()
     heading = opts.resolved_heading(scanner)
     t0 = time.perf_counter()
@@ -134,33 +212,16 @@ def synthesize(
     split_sp = split_spatial(
         poses, m, _rng(opts.seed, _STREAM_SPATIAL), val_fraction=opts.val_fraction, block_m=opts.split_block_m
     )
-    angles = scanner.angles_array()
-    caster = Raycaster(m, unknown=opts.unknown)
+    maker = ScanMaker(m, scanner, opts.effects, unknown=opts.unknown, threads=threads)
+    beams = maker.angles_rad.size
     T_base_laser = scanner.T_base_laser.as_array()
     meta = _meta(m, scanner, opts, heading, n, split, split_sp)
-    cast_s = 0.0
     with atomic_directory(Path(out_dir), force=force) as tmp:
-        ranges = np.lib.format.open_memmap(
-            tmp / "ranges.npy", mode="w+", dtype=np.float32, shape=(n, len(angles))
-        )
+        ranges = np.lib.format.open_memmap(tmp / "ranges.npy", mode="w+", dtype=np.float32, shape=(n, beams))
         for chunk, start in enumerate(range(0, n, CHUNK_SCANS)):
             stop = min(n, start + CHUNK_SCANS)
             laser = se2_compose(poses[start:stop], T_base_laser)
-            tc = time.perf_counter()
-            raw = caster.cast(laser, angles, scanner.range_max_m, threads=threads)
-            cast_s += time.perf_counter() - tc
-            if not opts.effects.is_noop():
-                raw = apply_effects(
-                    raw,
-                    laser,
-                    angles,
-                    m,
-                    opts.effects,
-                    _rng(opts.seed, _STREAM_EFFECTS, chunk),
-                    range_min_m=scanner.range_min_m,
-                    range_max_m=scanner.range_max_m,
-                )
-            ranges[start:stop] = scanner.encode_no_return(raw)
+            ranges[start:stop] = maker.scans_at(laser, _rng(opts.seed, _STREAM_EFFECTS, chunk))
             if progress is not None:
                 progress(stop)
         ranges.flush()
@@ -173,18 +234,15 @@ def synthesize(
             np.save(tmp / "region.npy", np.asarray(region, dtype=bool))
         (tmp / "preview.png").write_bytes(preview)
         seconds = time.perf_counter() - t0
-        meta["timing"] = {
-            "seconds": seconds,
-            "raycast_seconds": cast_s,
-            "rays_per_s": n * len(angles) / max(cast_s, 1e-9),
-        }
+        rays_per_s = n * beams / max(maker.cast_seconds, 1e-9)
+        meta["timing"] = {"seconds": seconds, "raycast_seconds": maker.cast_seconds, "rays_per_s": rays_per_s}
         (tmp / "meta.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
     return SynthResult(
         path=Path(out_dir),
         n=n,
-        beams=len(angles),
+        beams=beams,
         seconds=seconds,
-        rays_per_s=n * len(angles) / max(cast_s, 1e-9),
+        rays_per_s=rays_per_s,
         meta=meta,
     )
 
