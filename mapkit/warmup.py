@@ -41,8 +41,20 @@ def _raycaster() -> None:
         caster.cast(poses, angles, float("inf"), threads=1)
 
 
+def _refiner() -> None:
+    from mapkit.localize.refine import prepare_lm, refine_lm
+
+    occ = np.zeros((40, 40), dtype=bool)
+    occ[[0, -1], :] = occ[:, [0, -1]] = True
+    a = np.linspace(-np.pi, np.pi, 32, endpoint=False)
+    pts = np.stack([0.8 * np.cos(a), 0.8 * np.sin(a)], axis=1)
+    for surface in ("centre", "boundary"):
+        field = prepare_lm(occ, 0.05, np.zeros(3), surface=surface)
+        refine_lm(field, pts, np.array([[1.0, 1.0, 0.1], [0.9, 1.1, -0.1]]))
+
+
 #: What ``warm_up`` compiles, by name: each entry calls its kernels through the public API.
-STAGES: dict[str, Callable[[], None]] = {"raycast": _raycaster}
+STAGES: dict[str, Callable[[], None]] = {"raycast": _raycaster, "refine": _refiner}
 
 
 def warm_up(*, verbose: bool = False) -> dict[str, float]:
