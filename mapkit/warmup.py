@@ -37,8 +37,9 @@ def _raycaster() -> None:
     angles = np.linspace(-np.pi, np.pi, 8, endpoint=False)
     for unknown in ("occupied", "free"):
         caster = Raycaster(m, unknown=unknown, backend="numba")
-        caster.cast(poses, angles, 5.0, threads=1)
-        caster.cast(poses, angles, float("inf"), threads=1)
+        for threads in (1, 2):  # the serial kernel and the parallel one
+            caster.cast(poses, angles, 5.0, threads=threads)
+            caster.cast(poses, angles, float("inf"), threads=threads)
 
 
 def _refiner() -> None:

@@ -32,9 +32,10 @@ def test_a_command_after_warm_up_compiles_nothing(tmp_path: object) -> None:
         "m = generate_apartment(rooms=2, seed=2, size_m=(6.0, 8.0))\n"
         "out = pathlib.Path(tempfile.mkdtemp()) / 'ds'\n"
         "opts = SynthOptions(n=200, seed=0)\n"
-        "synthesize(m, scanner_preset('paper'), out, opts, threads=1, preview_scans=0)\n"
-        "s = k.cast_kernel.stats\n"
-        "print(sum(s.cache_hits.values()), sum(s.cache_misses.values()))\n"
+        "synthesize(m, scanner_preset('paper'), out, opts, threads=2, preview_scans=0)\n"
+        "synthesize(m, scanner_preset('paper'), out.with_name('ds1'), opts, threads=1, preview_scans=0)\n"
+        "st = [k.cast_kernel.stats, k.cast_kernel_serial.stats]\n"
+        "print(sum(sum(s.cache_hits.values()) for s in st), sum(sum(s.cache_misses.values()) for s in st))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     hits, misses = (int(x) for x in out.stdout.split())

@@ -363,6 +363,21 @@ def _cast_pose_interior(A, Wp, u, v, c, s, ca, sa, res, range_max_m, rmax, leapm
                     act_b = False
 
 
+@njit(cache=True, fastmath=False, nogil=True, inline="always")
+def _cast_pose(A, Wp, W, H, u, v, yaw, ca, sa, res, range_max_m, rmax, leapmin, free_outside, out_row):  # type: ignore[no-untyped-def]
+    """All beams of one pose into ``out_row`` (B,)."""
+    nbeams = ca.shape[0]
+    c = math.cos(yaw)
+    s = math.sin(yaw)
+    if u > 0.0 and u < W and v > 0.0 and v < H and u != math.floor(u) and v != math.floor(v):
+        _cast_pose_interior(A, Wp, u, v, c, s, ca, sa, res, range_max_m, rmax, leapmin, out_row)
+    else:
+        for j in range(nbeams):
+            dx, dy = _direction(c, s, ca[j], sa[j])
+            t = _ray_general(A, Wp, W, H, u, v, dx, dy, rmax, leapmin, free_outside)
+            out_row[j] = _to_metres(t, res, range_max_m)
+
+
 @njit(parallel=True, cache=True, fastmath=False)
 def cast_kernel(A, Wp, W, H, us, vs, yaws, ca, sa, res, range_max_m, rmax, leapmin, free_outside, out):  # type: ignore[no-untyped-def]
     """Ranges ``out[i, j]`` (metres, float32) for poses ``i`` and beams ``j``.
@@ -373,17 +388,18 @@ def cast_kernel(A, Wp, W, H, us, vs, yaws, ca, sa, res, range_max_m, rmax, leapm
     poses (a pose's beams share its first leap and trigonometry, and 360 beams are work
     enough to schedule).
     """
-    n = us.shape[0]
-    nbeams = ca.shape[0]
-    for i in prange(n):
-        u = us[i]
-        v = vs[i]
-        c = math.cos(yaws[i])
-        s = math.sin(yaws[i])
-        if u > 0.0 and u < W and v > 0.0 and v < H and u != math.floor(u) and v != math.floor(v):
-            _cast_pose_interior(A, Wp, u, v, c, s, ca, sa, res, range_max_m, rmax, leapmin, out[i])
-        else:
-            for j in range(nbeams):
-                dx, dy = _direction(c, s, ca[j], sa[j])
-                t = _ray_general(A, Wp, W, H, u, v, dx, dy, rmax, leapmin, free_outside)
-                out[i, j] = _to_metres(t, res, range_max_m)
+    for i in prange(us.shape[0]):
+        _cast_pose(
+            A, Wp, W, H, us[i], vs[i], yaws[i], ca, sa, res, range_max_m, rmax, leapmin, free_outside, out[i]
+        )
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def cast_kernel_serial(A, Wp, W, H, us, vs, yaws, ca, sa, res, range_max_m, rmax, leapmin, free_outside, out):  # type: ignore[no-untyped-def]
+    """:func:`cast_kernel` on the calling thread only: no thread pool is started, so it
+    suits one thread per process (per-scan scoring, forked workers) and costs no
+    scheduling on small batches."""
+    for i in range(us.shape[0]):
+        _cast_pose(
+            A, Wp, W, H, us[i], vs[i], yaws[i], ca, sa, res, range_max_m, rmax, leapmin, free_outside, out[i]
+        )

@@ -458,10 +458,18 @@ class Raycaster:
             # NUMBA_NUM_THREADS (the pool size) is set at runtime, so mypy cannot see it
             pool = int(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
             want = min(choose_threads(threads), pool)
+            chunk = max(1, _CHUNK_RAYS_NUMBA // nbeams)
+            if want == 1:  # no thread pool at all: cheaper for small batches, safe to fork after
+                for i0 in range(0, n, chunk):
+                    u, v, yaw = _image_poses(m, p[i0 : i0 + chunk])
+                    self._kernels.cast_kernel_serial(
+                        self._flat, wp, w, h, u, v, yaw, ca, sa, res, range_max,
+                        rmax_cells, _LEAP_MIN, free_outside, out[i0 : i0 + chunk],
+                    )  # fmt: skip
+                return out
             previous = numba.get_num_threads()
             numba.set_num_threads(want)
             try:
-                chunk = max(1, _CHUNK_RAYS_NUMBA // nbeams)
                 for i0 in range(0, n, chunk):
                     u, v, yaw = _image_poses(m, p[i0 : i0 + chunk])
                     self._kernels.cast_kernel(
