@@ -135,12 +135,24 @@ class ScanScorer:
         model: the beam model (default :class:`BeamModel`).
     """
 
-    def __init__(self, m: OccupancyMap, scanner: ScannerModel, model: BeamModel | None = None) -> None:
+    def __init__(
+        self,
+        m: OccupancyMap,
+        scanner: ScannerModel,
+        model: BeamModel | None = None,
+        *,
+        through_walls: bool = True,
+    ) -> None:
+        from mapkit.localize.field import distance_field
+
         self.map = m
         self.scanner = scanner
         self.model = model or BeamModel()
+        self.through_walls = through_walls
         self._caster = Raycaster(m, unknown="occupied")
         self._angles = scanner.angles_array()
+        self._cos, self._sin = np.cos(self._angles), np.sin(self._angles)
+        self._dist_m = distance_field(m.occupied_mask, m.resolution_m, 1.0)
 
     def expected_ranges(self, T_map_base: ArrayLike, *, threads: int | None = 1) -> NDArray[np.float32]:
         """``(..., B)`` ranges the map predicts from robot poses ``(..., 3)`` (``+inf`` = none)."""
@@ -183,5 +195,37 @@ class ScanScorer:
             ~np.isfinite(expected),
             self.model,
         )
+        if self.through_walls:
+            resp = np.maximum(resp, self._through_wall(measured, expected, poses[rows]))
         out[rows] = resp.mean(axis=1)
+        return out
+
+    def _through_wall(
+        self, measured: NDArray[np.float64], expected: NDArray[np.float64], T_map_base: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """Agreement of beams that went *through* a mapped wall and ended on another one.
+
+        A map can show a wall where the scanner sees through: a door closed in the map but
+        open now, a doorway ``mapkit clean`` closed, glass. Such a beam (measured longer
+        than the map predicts) still agrees when its endpoint lies on a mapped surface:
+        ``exp(-d^2 / 2 sigma_hit^2)`` of the endpoint's distance ``d`` to the nearest
+        occupied cell (the likelihood field of Probabilistic Robotics ch. 6.4).
+        """
+        sig = self.model.sigma_hit_m
+        long = np.isfinite(measured) & (measured > expected + 3.0 * sig) & np.isfinite(expected)
+        out = np.zeros_like(measured)
+        if not long.any():
+            return out
+        laser = self.scanner.laser_poses(T_map_base)  # (n, 3)
+        i, j = np.nonzero(long)
+        a = laser[i, 2]
+        c, s = np.cos(a), np.sin(a)
+        z = measured[i, j]
+        lx, ly = z * self._cos[j], z * self._sin[j]
+        xy = np.stack([laser[i, 0] + c * lx - s * ly, laser[i, 1] + s * lx + c * ly], axis=-1)
+        rr, cc = self.map.world_to_cell(xy)
+        inside = self.map.in_bounds(rr, cc)
+        d = np.full(z.shape, np.inf)
+        d[inside] = self._dist_m[rr[inside], cc[inside]]
+        out[i, j] = np.exp(-0.5 * (d / sig) ** 2)
         return out

@@ -1,0 +1,205 @@
+"""Calibrating the ``confident`` rule on synthetic scans of the map itself.
+
+At deployment there is no ground truth to tune a confidence threshold on, but the map is
+known. :func:`calibrate` samples poses in the map's reachable free space (uniform headings),
+simulates the scanner there with the exact raycaster and realistic trouble (range noise,
+dropped beams, people and boxes the map does not know), localizes them with the localizer
+as it will run, and picks the two thresholds of :class:`~mapkit.localize.decide.DecisionRule`
+(``confident_score``: the share of beams the best pose explains; ``confident_gap``: its lead
+over the runner-up) that flag the most scans while the flagged ones stay correct (within
+``success_xy_m`` and ``success_yaw_rad``) at ``target_precision`` or better. Among the
+threshold pairs that reach it the one with the largest coverage wins; ties go to the
+stricter pair. When no pair reaches it, the strictest pair that flags anything is taken
+and :attr:`Calibration.reached` is False: the caller says so.
+
+The result is a small JSON file (:meth:`Calibration.save`), so a robot calibrates once per
+map and scanner and loads it at start-up.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mapkit.errors import MapkitError, UsageError
+from mapkit.fileio import atomic_write_text
+from mapkit.geometry import wrap_angle
+from mapkit.localize.decide import DecisionRule
+from mapkit.localize.pipeline import MapLocalizer
+from mapkit.scans.effects import SensorEffects
+
+__all__ = ["Calibration", "CalibrationOptions", "calibrate", "choose_thresholds"]
+
+_FORMAT = "mapkit-confidence-calibration/1"
+
+
+def _default_effects() -> SensorEffects:
+    return SensorEffects(
+        noise_sigma_m=0.02, dropout_prob=0.02, obstacle_fraction=0.5, people_max=3, boxes_max=1
+    )
+
+
+@dataclass(frozen=True)
+class CalibrationOptions:
+    """How the calibration scans are made and what "correct" means.
+
+    Attributes:
+        n_scans: synthetic scans (the precision is known to about ``1 / n_scans``).
+        seed: the same seed gives the same scans and thresholds.
+        effects: sensor effects of the synthetic scans (noise, dropout, unmapped obstacles).
+        clearance_m: the poses keep this far from walls (a robot's body).
+        target_precision: the share of flagged scans that must be correct.
+        success_xy_m, success_yaw_rad: what counts as correct.
+    """
+
+    n_scans: int = 400
+    seed: int = 0
+    effects: SensorEffects = field(default_factory=_default_effects)
+    clearance_m: float = 0.2
+    target_precision: float = 0.995
+    success_xy_m: float = 0.25
+    success_yaw_rad: float = math.radians(5.0)
+
+    def __post_init__(self) -> None:
+        n = self.n_scans
+        if isinstance(n, bool) or not isinstance(n, int) or n < 20:
+            raise UsageError(f"calibration needs at least 20 scans, got {n!r}")
+        if not 0.5 <= self.target_precision < 1.0:
+            raise UsageError(f"target precision must lie in [0.5, 1), got {self.target_precision!r}")
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """The calibrated rule and what it achieved on the synthetic scans."""
+
+    rule: DecisionRule
+    n_scans: int
+    correct: float
+    """Share of synthetic scans whose best pose was correct."""
+    coverage: float
+    """Share of synthetic scans the calibrated rule flags confident."""
+    precision: float
+    """Share of those that are correct."""
+    reached: bool
+    """Whether ``precision >= target_precision``."""
+    target_precision: float
+    scanner: str
+    map_sha256: str
+
+    def as_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["rule"] = self.rule.as_dict()
+        return {"format": _FORMAT, **d}
+
+    def save(self, path: str | Path) -> Path:
+        """Write the calibration as JSON (atomically); returns the path."""
+        p = Path(path)
+        atomic_write_text(p, json.dumps(self.as_dict(), indent=2) + "\n")
+        return p
+
+    @classmethod
+    def load(cls, path: str | Path) -> Calibration:
+        """Read a calibration written by :meth:`save` (one-line errors for anything else)."""
+        p = Path(path)
+        try:
+            data = json.loads(p.read_text())
+        except FileNotFoundError:
+            raise MapkitError(f"{p}: no such calibration file") from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise MapkitError(f"{p}: not a mapkit calibration file ({err})") from None
+        if not isinstance(data, dict) or data.get("format") != _FORMAT:
+            raise MapkitError(f"{p}: not a mapkit calibration file (format {_FORMAT} expected)")
+        try:
+            body = {k: v for k, v in data.items() if k != "format"}
+            body["rule"] = DecisionRule.from_dict(body["rule"])
+            return cls(**body)
+        except (KeyError, TypeError, UsageError) as err:
+            raise MapkitError(f"{p}: damaged calibration file ({err})") from None
+
+
+def choose_thresholds(
+    best: NDArray[np.float64],
+    gap: NDArray[np.float64],
+    correct: NDArray[np.bool_],
+    eligible: NDArray[np.bool_],
+    target_precision: float,
+) -> tuple[float, float, bool]:
+    """``(score, gap, reached)``: the pair of thresholds with the largest coverage at the precision.
+
+    Args:
+        best: ``(N,)`` score of each scan's best pose (NaN: not localized).
+        gap: ``(N,)`` its lead over the runner-up.
+        correct: ``(N,)`` whether the best pose is correct.
+        eligible: ``(N,)`` scans the rule may flag at all (localized, not ambiguous).
+        target_precision: the wanted share of correct among flagged.
+    """
+    ok = eligible & np.isfinite(best) & np.isfinite(gap)
+    if not ok.any():
+        return 1.0, 1.0, False
+    s_cands = np.unique(np.concatenate([[0.0], np.quantile(best[ok], np.linspace(0, 0.95, 40))]))
+    g_cands = np.unique(np.concatenate([[0.0], np.quantile(gap[ok], np.linspace(0, 0.95, 40))]))
+    best_pick: tuple[int, float, float] | None = None  # (covered, s, g)
+    strictest: tuple[float, float] = (float(s_cands[-1]), float(g_cands[-1]))
+    for s in s_cands:
+        for g in g_cands:
+            flag = ok & (best >= s) & (gap >= g)
+            k = int(flag.sum())
+            if k == 0:
+                continue
+            if correct[flag].mean() >= target_precision and (best_pick is None or k > best_pick[0]):
+                best_pick = (k, float(s), float(g))
+    if best_pick is None:
+        return strictest[0], strictest[1], False
+    return best_pick[1], best_pick[2], True
+
+
+def calibrate(
+    loc: MapLocalizer,
+    options: CalibrationOptions | None = None,
+    *,
+    workers: int = 1,
+    progress: Callable[[int], None] | None = None,
+) -> Calibration:
+    """Calibrate ``loc``'s confident rule on synthetic scans of its own map (module docstring)."""
+    from mapkit.scans.sampling import sample_poses
+    from mapkit.scans.synth import ScanMaker, grid_sha256
+
+    opts = options or CalibrationOptions()
+    m, scanner = loc.map, loc.scanner
+    rng = np.random.default_rng(opts.seed)
+    poses = sample_poses(m, opts.n_scans, rng, clearance_m=opts.clearance_m, heading="uniform")
+    maker = ScanMaker(m, scanner, opts.effects, threads=1)
+    scans = maker.scans_at(scanner.laser_poses(poses), rng, encode=False)
+    loose = loc.with_rule(loc.rule.with_confidence(0.0, 0.0))
+    hyp = loose.localize_parallel(scans, workers=workers, progress=progress)
+    est = hyp.best()
+    d_xy = np.hypot(est[:, 0] - poses[:, 0], est[:, 1] - poses[:, 1])
+    d_yaw = np.abs(wrap_angle(est[:, 2] - poses[:, 2]))
+    correct = np.asarray((d_xy <= opts.success_xy_m) & (d_yaw <= opts.success_yaw_rad))  # NaN -> False
+    best = hyp.scores[:, 0]
+    runner = np.where(np.isfinite(hyp.scores[:, 1]), hyp.scores[:, 1], 0.0)
+    gap = best - runner
+    assert hyp.ambiguous is not None
+    eligible = hyp.localized() & ~hyp.ambiguous
+    s, g, reached = choose_thresholds(best, gap, correct, eligible, opts.target_precision)
+    rule = loc.rule.with_confidence(s, g)
+    flag = eligible & (best >= s) & (gap >= g)
+    n_flag = int(flag.sum())
+    return Calibration(
+        rule=rule,
+        n_scans=opts.n_scans,
+        correct=float(correct.mean()),
+        coverage=n_flag / opts.n_scans,
+        precision=float(correct[flag].mean()) if n_flag else float("nan"),
+        reached=reached,
+        target_precision=opts.target_precision,
+        scanner=scanner.name,
+        map_sha256=grid_sha256(m),
+    )

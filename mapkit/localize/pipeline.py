@@ -1,0 +1,357 @@
+"""A localizer as four stages: propose -> refine -> score -> decide.
+
+:class:`MapLocalizer` implements :class:`~mapkit.localize.interface.Localizer` for any
+**proposal** stage (:class:`Proposer`: a scan's endpoints in, candidate laser poses out); the
+other three are shared by every method:
+
+1. **propose**: candidate poses ``T_map_laser`` of the scan; for ``--method correlative``
+   the global branch-and-bound search over the whole map (:class:`CorrelativeProposer`,
+   :mod:`mapkit.localize.correlative`); the network proposes in the next issue;
+2. **refine**: each candidate registered to the map to sub-cell accuracy
+   (:func:`mapkit.localize.refine.refine_lm`), with its covariance;
+3. **score**: each refined pose scored with the exact raycaster and the beam model
+   (:class:`mapkit.localize.score.ScanScorer`: the share of beams the map explains);
+4. **decide**: distinct places, the best and its runner-up, ``ambiguous``, ``confident``,
+   or not localized with a reason (:func:`mapkit.localize.decide.decide`).
+
+Frames: the stages work on the laser pose ``T_map_laser`` (where the beams start);
+hypotheses are returned as robot base poses ``T_map_base = T_map_laser * T_base_laser^-1``,
+like every :class:`Localizer`. Maps whose origin has a yaw are searched in their grid frame.
+
+Many scans: :meth:`MapLocalizer.localize` runs scan after scan in this process;
+:meth:`MapLocalizer.localize_parallel` hands chunks of scans to worker processes (each
+stage's kernels are single-threaded). Workers are *spawned*, not forked: a process that has
+run a numba parallel kernel must not fork (its thread pool does not survive it). A
+localizer pickles as what it was built from (map, scanner, stages' options) and rebuilds its
+tables in the worker, a fraction of a second.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from mapkit.errors import UsageError
+from mapkit.geometry import se2_compose, se2_inverse
+from mapkit.localize.decide import DecisionRule, decide
+from mapkit.localize.interface import Hypotheses
+from mapkit.localize.refine import LMField, Surface, prepare_lm, refine_lm
+from mapkit.localize.score import BeamModel, ScanScorer, no_return_mask
+from mapkit.occupancy.occmap import OccupancyMap
+from mapkit.scans.scanner import ScannerModel
+
+if TYPE_CHECKING:
+    from mapkit.localize.correlative import SearchParams
+
+__all__ = ["CorrelativeProposer", "LocalizerOptions", "MapLocalizer", "Proposer", "ScanFix"]
+
+
+class Proposer(Protocol):
+    """The proposal stage: candidate laser poses for one scan."""
+
+    def propose(self, points_laser_m: NDArray[np.float64], yaw_rad: float | None) -> NDArray[np.float64]:
+        """``(M, 2)`` endpoints in the laser frame (and the laser's yaw when known) ->
+        ``(K, 3)`` candidate ``T_map_laser``, best first (``K`` may be 0)."""
+        ...
+
+
+@dataclass(frozen=True)
+class LocalizerOptions:
+    """Options of the shared stages.
+
+    Attributes:
+        surface: where the map's walls lie for refinement: ``"centre"`` of the occupied
+            cells (maps made from real scans) or their ``"boundary"`` (scans raycast by
+            mapkit); see :mod:`mapkit.localize.refine`.
+        max_distance_m: clip of the distance field.
+        beam_model: the scoring model.
+        rule: the decision thresholds (replaced by a calibration).
+        covariance_floor_xy_m: standard deviation added to x and y of every covariance:
+            the map itself is wrong by about this much (1.3 cm measured on the Intel lab).
+        covariance_floor_yaw_rad: the same for the heading (0.3 deg).
+    """
+
+    surface: Surface = "centre"
+    max_distance_m: float = 1.0
+    beam_model: BeamModel = field(default_factory=BeamModel)
+    rule: DecisionRule = field(default_factory=DecisionRule)
+    covariance_floor_xy_m: float = 0.013
+    covariance_floor_yaw_rad: float = math.radians(0.3)
+
+    def __post_init__(self) -> None:
+        if self.surface not in ("centre", "boundary"):
+            raise UsageError(f"surface must be 'centre' or 'boundary', got {self.surface!r}")
+
+
+@dataclass(frozen=True)
+class ScanFix:
+    """What the stages say about one scan (see :class:`~mapkit.localize.interface.Hypotheses`).
+
+    ``poses`` ``(K, 3)`` base poses best first (distinct places), ``scores`` ``(K,)``,
+    ``covariance`` ``(3, 3)`` of the best (NaN when not localized).
+    """
+
+    poses: NDArray[np.float64]
+    scores: NDArray[np.float64]
+    covariance: NDArray[np.float64]
+    localized: bool
+    reason: str
+    ambiguous: bool
+    confident: bool
+
+
+class CorrelativeProposer:
+    """Global correlative search by branch and bound (:mod:`mapkit.localize.correlative`).
+
+    Candidates lie in the map's free cells; the search runs in the grid frame (so an origin
+    yaw is handled by one composition) on the likelihood field of the occupied cells.
+    """
+
+    def __init__(self, m: OccupancyMap, params: SearchParams | None = None) -> None:
+        from mapkit.localize.correlative import SearchParams, build_search_map
+
+        self.map = m
+        self.params = params if params is not None else SearchParams()
+        self.T_map_grid = m.origin.as_array()
+        self.search_map = build_search_map(
+            m.occupied_mask, m.free_mask, m.resolution_m, (0.0, 0.0), self.params
+        )
+
+    def __getstate__(self) -> dict[str, object]:
+        return {"map": self.map, "params": self.params}
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__init__(state["map"], state["params"])  # type: ignore[misc]
+
+    def propose(self, points_laser_m: NDArray[np.float64], yaw_rad: float | None) -> NDArray[np.float64]:
+        from mapkit.localize.correlative import match_bnb
+
+        params = self.params
+        if yaw_rad is not None:
+            # known heading: search a small window around it (in the grid frame)
+            params = params.with_(
+                yaw_center_rad=float(yaw_rad - self.T_map_grid[2]), yaw_window_rad=math.radians(10.0)
+            )
+        res = match_bnb(self.search_map, points_laser_m, params)
+        if len(res.poses_xyyaw) == 0:
+            return np.zeros((0, 3))
+        return np.asarray(se2_compose(self.T_map_grid, res.poses_xyyaw), dtype=np.float64)
+
+
+def _covariance_of_base(
+    cov_laser: NDArray[np.float64], T_map_laser: NDArray[np.float64], T_map_base: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Carry a ``(3, 3)`` covariance of ``T_map_laser`` to the rigidly attached base pose."""
+    dx = T_map_base[0] - T_map_laser[0]
+    dy = T_map_base[1] - T_map_laser[1]
+    J = np.array([[1.0, 0.0, -dy], [0.0, 1.0, dx], [0.0, 0.0, 1.0]])
+    return np.asarray(J @ cov_laser @ J.T, dtype=np.float64)
+
+
+class MapLocalizer:
+    """A :class:`~mapkit.localize.interface.Localizer` from a proposal stage and the shared stages.
+
+    Args:
+        m: the map (the one the scans are localized in).
+        scanner: the scans' beam geometry and mount.
+        proposer: the proposal stage (default: :class:`CorrelativeProposer` on ``m``).
+        options: options of the shared stages.
+        top_k: hypotheses kept per scan (distinct places, best first).
+    """
+
+    heading_estimated = True
+
+    def __init__(
+        self,
+        m: OccupancyMap,
+        scanner: ScannerModel,
+        proposer: Proposer | None = None,
+        options: LocalizerOptions | None = None,
+        *,
+        top_k: int = 4,
+    ) -> None:
+        if not m.free_mask.any():
+            raise UsageError("the map has no free space to localize in")
+        if not m.occupied_mask.any():
+            raise UsageError("the map has no occupied cells to match scans against")
+        if isinstance(top_k, bool) or not isinstance(top_k, int) or top_k < 2:
+            raise UsageError(f"top_k must be an integer >= 2 (the best and a runner-up), got {top_k!r}")
+        self.map = m
+        self._scanner = scanner
+        self.options = options or LocalizerOptions()
+        self.top_k = top_k
+        self.proposer: Proposer = proposer if proposer is not None else CorrelativeProposer(m)
+        self.lm_field: LMField = prepare_lm(
+            m.occupied_mask, m.resolution_m, m.origin.as_array(),
+            max_distance_m=self.options.max_distance_m, surface=self.options.surface,
+        )  # fmt: skip
+        self.scorer = ScanScorer(m, scanner, self.options.beam_model)
+        self._cos = np.cos(scanner.angles_array())
+        self._sin = np.sin(scanner.angles_array())
+        self._T_laser_base = se2_inverse(scanner.T_base_laser.as_array())
+        floor = np.array([self.options.covariance_floor_xy_m] * 2 + [self.options.covariance_floor_yaw_rad])
+        self._cov_floor = np.diag(floor**2)
+
+    def __getstate__(self) -> dict[str, object]:
+        return {"m": self.map, "scanner": self._scanner, "proposer": self.proposer,
+                "options": self.options, "top_k": self.top_k}  # fmt: skip
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__init__(**state)  # type: ignore[misc]
+
+    # -- the Localizer interface --------------------------------------------------------
+
+    @property
+    def scanner(self) -> ScannerModel:
+        return self._scanner
+
+    @property
+    def needs_yaw(self) -> bool:
+        return False
+
+    @property
+    def rule(self) -> DecisionRule:
+        return self.options.rule
+
+    def with_rule(self, rule: DecisionRule) -> MapLocalizer:
+        """This localizer with other decision thresholds (the tables are shared, not rebuilt)."""
+        from dataclasses import replace
+
+        other = object.__new__(MapLocalizer)
+        other.__dict__.update(self.__dict__)
+        other.options = replace(self.options, rule=rule)
+        return other
+
+    def localize(self, ranges_m: ArrayLike, *, yaw_rad: ArrayLike | None = None) -> Hypotheses:
+        """Scans ``(N, B)`` metres -> :class:`Hypotheses` (``top_k`` per scan, decided)."""
+        r, yaw = self._check(ranges_m, yaw_rad)
+        return self._collect(
+            self.fix(r[i], None if yaw is None else float(yaw[i])) for i in range(r.shape[0])
+        )
+
+    def localize_parallel(
+        self,
+        ranges_m: ArrayLike,
+        *,
+        yaw_rad: ArrayLike | None = None,
+        workers: int = 1,
+        progress: Callable[[int], None] | None = None,
+    ) -> Hypotheses:
+        """:meth:`localize` over ``workers`` forked processes; ``progress(n_done)`` after each chunk."""
+        r, yaw = self._check(ranges_m, yaw_rad)
+        n = r.shape[0]
+        chunk = 16
+        starts = list(range(0, n, chunk))
+        fixes: list[ScanFix] = []
+        if workers <= 1 or n <= chunk:
+            for s in starts:
+                part = self.localize_fixes(r[s : s + chunk], None if yaw is None else yaw[s : s + chunk])
+                fixes.extend(part)
+                if progress is not None:
+                    progress(len(fixes))
+            return self._collect(iter(fixes))
+        spans = [(r[s : s + chunk], None if yaw is None else yaw[s : s + chunk]) for s in starts]
+        ctx = multiprocessing.get_context("spawn")
+        with ctx.Pool(min(workers, len(spans)), initializer=_init_worker, initargs=(self,)) as pool:
+            for part in pool.imap(_work, spans):
+                fixes.extend(part)
+                if progress is not None:
+                    progress(len(fixes))
+        return self._collect(iter(fixes))
+
+    # -- the stages -------------------------------------------------------------------
+
+    def endpoints(self, ranges_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``(B,)`` ranges -> ``(M, 2)`` endpoints of the beams with a return, laser frame."""
+        ok = ~no_return_mask(ranges_m, self._scanner)
+        r = ranges_m[ok]
+        return np.stack([r * self._cos[ok], r * self._sin[ok]], axis=1)
+
+    def fix(self, ranges_m: NDArray[np.float64], yaw_rad: float | None = None) -> ScanFix:
+        """One scan ``(B,)`` through the four stages (``yaw_rad``: the base's yaw, when known)."""
+        rule = self.options.rule
+        pts = self.endpoints(ranges_m)
+        nan_cov = np.full((3, 3), np.nan)
+        if pts.shape[0] < rule.min_returns:
+            d = decide(np.zeros((0, 3)), np.zeros(0), pts.shape[0], rule)
+            return ScanFix(np.zeros((0, 3)), np.zeros(0), nan_cov, False, d.reason, False, False)
+        yaw_laser = None if yaw_rad is None else yaw_rad + self._scanner.T_base_laser.yaw_rad
+        cand = self.proposer.propose(pts, yaw_laser)
+        if cand.shape[0] == 0:
+            d = decide(np.zeros((0, 3)), np.zeros(0), pts.shape[0], rule)
+            return ScanFix(np.zeros((0, 3)), np.zeros(0), nan_cov, False, d.reason, False, False)
+        ref = refine_lm(self.lm_field, pts, cand, min_points=1)
+        T_map_laser = ref.T_map_laser
+        T_map_base = se2_compose(T_map_laser, self._T_laser_base)
+        scores = self.scorer.score(ranges_m[None, :], T_map_base[None])[0]
+        d = decide(T_map_base, scores, pts.shape[0], rule)
+        order = d.order[: self.top_k]
+        cov = nan_cov
+        if d.localized:
+            b = int(order[0])
+            cov = _covariance_of_base(ref.covariance[b], T_map_laser[b], T_map_base[b]) + self._cov_floor
+        return ScanFix(T_map_base[order], scores[order], cov, d.localized, d.reason, d.ambiguous, d.confident)
+
+    def localize_fixes(
+        self, ranges_m: NDArray[np.float64], yaw_rad: NDArray[np.float64] | None
+    ) -> list[ScanFix]:
+        return [
+            self.fix(ranges_m[i], None if yaw_rad is None else float(yaw_rad[i]))
+            for i in range(len(ranges_m))
+        ]
+
+    # -- helpers ----------------------------------------------------------------------
+
+    def _check(
+        self, ranges_m: ArrayLike, yaw_rad: ArrayLike | None
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
+        r = np.asarray(ranges_m, dtype=np.float64)
+        b = self._scanner.beam_count
+        if r.ndim != 2 or r.shape[1] != b:
+            raise UsageError(
+                f"scans must be (N, {b}) ranges for scanner {self._scanner.name!r}, got {r.shape}"
+            )
+        yaw = None if yaw_rad is None else np.asarray(yaw_rad, dtype=np.float64).reshape(-1)
+        if yaw is not None and yaw.shape[0] != r.shape[0]:
+            raise UsageError(f"yaw_rad must have one value per scan ({r.shape[0]}), got {yaw.shape[0]}")
+        return r, yaw
+
+    def _collect(self, fixes: Iterator[ScanFix]) -> Hypotheses:
+        items = list(fixes)
+        n, k = len(items), self.top_k
+        poses = np.full((n, k, 3), np.nan)
+        scores = np.full((n, k), np.nan)
+        cov = np.full((n, 3, 3), np.nan)
+        conf = np.zeros(n, dtype=bool)
+        amb = np.zeros(n, dtype=bool)
+        reasons: list[str] = []
+        for i, f in enumerate(items):
+            if f.localized:
+                poses[i, : len(f.poses)] = f.poses
+                scores[i, : len(f.scores)] = f.scores
+                cov[i] = f.covariance
+            conf[i], amb[i] = f.confident, f.ambiguous
+            reasons.append(f.reason)
+        return Hypotheses(
+            poses, scores, True, covariance=cov, confident=conf, ambiguous=amb, reasons=tuple(reasons)
+        )
+
+
+_WORKER: MapLocalizer | None = None
+
+
+def _init_worker(loc: MapLocalizer) -> None:
+    global _WORKER
+    _WORKER = loc
+
+
+def _work(span: tuple[NDArray[np.float64], NDArray[np.float64] | None]) -> list[ScanFix]:
+    """A worker's share: one chunk of scans (and their yaws)."""
+    assert _WORKER is not None
+    return _WORKER.localize_fixes(*span)

@@ -1,0 +1,77 @@
+"""One call that builds a calibrated localizer for a map and a scanner (what commands use).
+
+``mapkit localize`` and ``evaluate --method correlative`` both need the same three steps:
+build the stages for the map (:class:`~mapkit.localize.pipeline.MapLocalizer`), get the
+``confident`` rule (calibrated now on synthetic scans of the map, or loaded from an earlier
+calibration of the same map and scanner), and apply it. :func:`prepare_localizer` does them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+from mapkit.errors import MapkitError, UsageError
+from mapkit.localize.calibrate import Calibration, CalibrationOptions, calibrate
+from mapkit.localize.pipeline import LocalizerOptions, MapLocalizer
+from mapkit.localize.refine import Surface
+from mapkit.occupancy.occmap import OccupancyMap
+from mapkit.scans.scanner import ScannerModel
+
+__all__ = ["METHODS", "prepare_localizer", "surface_for"]
+
+#: The localization methods that need only the map.
+METHODS = ("correlative",)
+
+
+def surface_for(choice: str, simulated: bool) -> Surface:
+    """The refinement's wall surface for ``--surface auto|centre|boundary``.
+
+    ``auto``: ``boundary`` for scans mapkit raycast itself (a recording of ``mapkit simulate``
+    says so in its metadata), ``centre`` for real scans (their endpoints lie inside the
+    occupied cells of a map made from scans).
+    """
+    if choice == "auto":
+        return "boundary" if simulated else "centre"
+    if choice not in ("centre", "boundary"):
+        raise UsageError(f"--surface must be auto, centre or boundary, got {choice!r}")
+    return "centre" if choice == "centre" else "boundary"
+
+
+def prepare_localizer(
+    m: OccupancyMap,
+    scanner: ScannerModel,
+    *,
+    surface: Surface = "centre",
+    calibration: str | Path | None = None,
+    calibration_options: CalibrationOptions | None = None,
+    workers: int = 1,
+    progress: Callable[[int], None] | None = None,
+) -> tuple[MapLocalizer, Calibration]:
+    """A correlative localizer for ``m`` and ``scanner`` with its calibrated confident rule.
+
+    Args:
+        m: the map.
+        scanner: the scans' beam geometry and mount.
+        surface: the refinement's wall surface (:func:`surface_for`).
+        calibration: a calibration file from an earlier run (its map and scanner must be
+            these); ``None`` calibrates now (a few seconds).
+        calibration_options: how to calibrate when calibrating now.
+        workers: processes for the calibration.
+        progress: called with the number of calibration scans done.
+
+    Raises:
+        MapkitError: the calibration file does not belong to this map or scanner.
+    """
+    from mapkit.scans.synth import grid_sha256
+
+    loc = MapLocalizer(m, scanner, options=LocalizerOptions(surface=surface))
+    if calibration is not None:
+        cal = Calibration.load(calibration)
+        if cal.map_sha256 != grid_sha256(m):
+            raise MapkitError(f"{calibration}: calibrated for another map (its grid checksum differs)")
+        if cal.scanner != scanner.name:
+            raise MapkitError(f"{calibration}: calibrated for scanner {cal.scanner!r}, not {scanner.name!r}")
+    else:
+        cal = calibrate(loc, calibration_options, workers=workers, progress=progress)
+    return loc.with_rule(cal.rule), cal
