@@ -1,0 +1,103 @@
+"""The four-stage localizer: global fixes, ambiguity between twin rooms, refusals, determinism."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mapkit.errors import UsageError
+from mapkit.geometry import wrap_angle
+from mapkit.localize.pipeline import LocalizerOptions, MapLocalizer
+from mapkit.occupancy.generate import generate_apartment
+from mapkit.occupancy.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap
+from mapkit.scans.sampling import sample_poses
+from mapkit.scans.scanner import ScannerModel
+from mapkit.scans.synth import ScanMaker
+
+SCANNER = ScannerModel(
+    name="t360", angles_rad=tuple(np.linspace(-math.pi, math.pi, 180, endpoint=False)),
+    range_min_m=0.05, range_max_m=12.0,
+)  # fmt: skip
+
+
+def _twin_rooms() -> OccupancyMap:
+    """Two identical closed 3 x 2.5 m rooms with the same furniture, side by side."""
+    res = 0.05
+    grid = np.full((70, 150), UNKNOWN, dtype=np.int8)
+    for x0 in (5, 80):
+        room = np.full((60, 65), OCCUPIED, dtype=np.int8)
+        room[2:-2, 2:-2] = FREE
+        room[10:14, 10:30] = OCCUPIED  # a shelf
+        room[35:50, 45:49] = OCCUPIED  # a cupboard
+        grid[5:65, x0 : x0 + 65] = room
+    return OccupancyMap(grid=grid, resolution_m=res)
+
+
+def _scans(m: OccupancyMap, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    poses = sample_poses(m, n, rng, clearance_m=0.3, heading="uniform")
+    return poses, ScanMaker(m, SCANNER, threads=1).scans_at(SCANNER.laser_poses(poses), rng, encode=False)
+
+
+def _errors(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return np.hypot(est[:, 0] - gt[:, 0], est[:, 1] - gt[:, 1]), np.abs(wrap_angle(est[:, 2] - gt[:, 2]))
+
+
+@pytest.fixture(scope="module")
+def apartment() -> MapLocalizer:
+    m = generate_apartment(rooms=3, seed=5, size_m=(8.0, 10.0))
+    return MapLocalizer(m, SCANNER, options=LocalizerOptions(surface="boundary"))
+
+
+def test_noise_free_scans_are_found_anywhere_with_any_heading(apartment: MapLocalizer) -> None:
+    gt, scans = _scans(apartment.map, 12, seed=1)
+    hyp = apartment.localize(scans)
+    d, dyaw = _errors(hyp.best(), gt)
+    assert np.all(hyp.localized())
+    assert np.mean((d < 0.05) & (dyaw < math.radians(1.0))) >= 0.9
+    assert np.median(d) < 0.02
+    assert np.mean(hyp.ambiguous) <= 0.25  # an apartment is mostly not ambiguous
+    assert hyp.covariance is not None and np.all(np.linalg.eigvalsh(hyp.covariance[hyp.localized()]) > 0)
+    assert np.all(np.diff(hyp.scores, axis=1)[np.isfinite(np.diff(hyp.scores, axis=1))] <= 0)
+
+
+def test_twin_rooms_are_ambiguous_with_the_runner_up_in_the_other_room() -> None:
+    m = _twin_rooms()
+    loc = MapLocalizer(m, SCANNER, options=LocalizerOptions(surface="boundary"))
+    _, scans = _scans(m, 6, seed=3)
+    hyp = loc.localize(scans)
+    assert hyp.ambiguous is not None and hyp.confident is not None
+    assert hyp.ambiguous.mean() >= 0.8
+    assert not np.any(hyp.confident & hyp.ambiguous)
+    shift = np.abs(hyp.poses[:, 0, 0] - hyp.poses[:, 1, 0])
+    assert np.median(shift) == pytest.approx(75 * 0.05, abs=0.1)  # the twin, one room over
+
+
+def test_a_scan_with_too_few_returns_is_not_localized_with_its_reason(apartment: MapLocalizer) -> None:
+    _, scans = _scans(apartment.map, 1, seed=2)
+    few = np.full_like(scans, np.inf)
+    few[0, :5] = scans[0, :5]
+    hyp = apartment.localize(np.vstack([few, scans]))
+    assert not hyp.localized()[0] and hyp.localized()[1]
+    assert hyp.reasons is not None and "too few returns" in hyp.reasons[0] and hyp.reasons[1] == ""
+    assert np.all(np.isnan(hyp.poses[0]))
+
+
+def test_parallel_workers_give_the_same_answers(apartment: MapLocalizer) -> None:
+    _, scans = _scans(apartment.map, 40, seed=4)
+    a = apartment.localize(scans)
+    b = apartment.localize_parallel(scans, workers=2)
+    np.testing.assert_array_equal(a.poses, b.poses)
+    np.testing.assert_array_equal(a.confident, b.confident)
+
+
+def test_bad_input_is_refused() -> None:
+    empty = OccupancyMap(grid=np.full((20, 20), OCCUPIED, dtype=np.int8), resolution_m=0.05)
+    with pytest.raises(UsageError, match="no free space"):
+        MapLocalizer(empty, SCANNER)
+    m = generate_apartment(rooms=2, seed=1, size_m=(6.0, 8.0))
+    loc = MapLocalizer(m, SCANNER)
+    with pytest.raises(UsageError, match="scans must be"):
+        loc.localize(np.ones((2, 10)))
