@@ -11,7 +11,7 @@ import sys
 from collections.abc import Sequence
 
 from mapkit import __version__
-from mapkit.cli import clean, export, generate, info, simulate, synth, train
+from mapkit.cli import clean, export, generate, info, localize, simulate, synth, train
 from mapkit.cli.common import Parser, help_formatter, run
 
 __all__ = ["build_parser", "main"]
@@ -25,7 +25,8 @@ def build_parser() -> Parser:
         description="mapkit: stateless robot localization from one 2D LiDAR scan in a known map. "
         "Pipeline: map_server map -> mapkit clean -> mapkit synth -> mapkit train -> evaluate.",
         epilog="examples:\n  mapkit generate -o apartment.yaml\n  mapkit clean map.yaml\n"
-        "  mapkit info map_clean.yaml\n  mapkit synth --n 50000\n\n"
+        "  mapkit info map_clean.yaml\n  mapkit synth --n 50000\n"
+        "  mapkit localize run.mcap --map map_clean.yaml -o out/\n\n"
         "Run 'mapkit COMMAND --help' for a command's options.",
         formatter_class=help_formatter(),
     )
@@ -38,6 +39,7 @@ def build_parser() -> Parser:
     simulate.add_parser(sub)
     train.add_parser(sub)
     export.add_parser(sub)
+    localize.add_parser(sub)
     return parser
 
 

@@ -34,8 +34,9 @@ from mapkit.geometry import wrap_angle
 from mapkit.localize.decide import DecisionRule
 from mapkit.localize.pipeline import MapLocalizer
 from mapkit.scans.effects import SensorEffects
+from mapkit.scans.scanner import ScannerModel
 
-__all__ = ["Calibration", "CalibrationOptions", "calibrate", "choose_thresholds"]
+__all__ = ["Calibration", "CalibrationOptions", "calibrate", "choose_thresholds", "scanner_sha256"]
 
 _FORMAT = "mapkit-confidence-calibration/1"
 
@@ -91,6 +92,8 @@ class Calibration:
     """Whether ``precision >= target_precision``."""
     target_precision: float
     scanner: str
+    scanner_sha256: str
+    """Checksum of the beam geometry (:func:`scanner_sha256`): another bag of the same scanner matches."""
     map_sha256: str
 
     def as_dict(self) -> dict[str, Any]:
@@ -122,6 +125,18 @@ class Calibration:
             return cls(**body)
         except (KeyError, TypeError, UsageError) as err:
             raise MapkitError(f"{p}: damaged calibration file ({err})") from None
+
+
+def scanner_sha256(scanner: ScannerModel) -> str:
+    """Checksum of what the calibration depends on: beam directions in the base frame, range
+    limits and the mount position (rounded to 1e-6 rad and 1 mm), not the scanner's name."""
+    import hashlib
+
+    h = hashlib.sha256()
+    h.update(np.round(scanner.angles_in_base_rad(), 6).tobytes())
+    mount = scanner.T_base_laser
+    h.update(np.round([scanner.range_min_m, scanner.range_max_m, mount.x_m, mount.y_m], 3).tobytes())
+    return h.hexdigest()
 
 
 def choose_thresholds(
@@ -201,5 +216,6 @@ def calibrate(
         reached=reached,
         target_precision=opts.target_precision,
         scanner=scanner.name,
+        scanner_sha256=scanner_sha256(scanner),
         map_sha256=grid_sha256(m),
     )

@@ -12,7 +12,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from mapkit.errors import MapkitError, UsageError
-from mapkit.localize.calibrate import Calibration, CalibrationOptions, calibrate
+from mapkit.localize.calibrate import Calibration, CalibrationOptions, calibrate, scanner_sha256
 from mapkit.localize.pipeline import LocalizerOptions, MapLocalizer
 from mapkit.localize.refine import Surface
 from mapkit.occupancy.occmap import OccupancyMap
@@ -70,8 +70,10 @@ def prepare_localizer(
         cal = Calibration.load(calibration)
         if cal.map_sha256 != grid_sha256(m):
             raise MapkitError(f"{calibration}: calibrated for another map (its grid checksum differs)")
-        if cal.scanner != scanner.name:
-            raise MapkitError(f"{calibration}: calibrated for scanner {cal.scanner!r}, not {scanner.name!r}")
+        if cal.scanner_sha256 != scanner_sha256(scanner):
+            raise MapkitError(
+                f"{calibration}: calibrated for another scanner ({cal.scanner}: other beams, range or mount)"
+            )
     else:
         cal = calibrate(loc, calibration_options, workers=workers, progress=progress)
     return loc.with_rule(cal.rule), cal

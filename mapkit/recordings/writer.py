@@ -1,4 +1,5 @@
-"""Writing a recording: a simulated robot run as one bare MCAP file (:func:`write_recording`).
+"""Writing bags: a simulated robot run (:func:`write_recording`) and pose fixes for nav2
+(:func:`write_initial_poses`), each as one bare MCAP file.
 
 :func:`write_recording` writes ``/scan``, ``/ground_truth``, ``/tf`` and ``/tf_static`` under
 the names of :class:`RecordingFrames`, with beams as a ``sensor_msgs/LaserScan`` can hold
@@ -7,8 +8,12 @@ and :func:`mapkit.recordings.trajectories.read_ground_truth` read back what was 
 Given the map the run was driven in, it also states that map's frame in the bag's
 metadata (:class:`~mapkit.recordings.trajectories.MapFrame`).
 
+:func:`write_initial_poses` writes ``geometry_msgs/msg/PoseWithCovarianceStamped`` messages on
+``/initialpose`` in the map frame: what nav2's AMCL (and RViz's "2D Pose Estimate") publishes
+to set a robot's pose, so a bag of fixes from ``mapkit localize`` can be played to a robot.
+
 The top of :mod:`mapkit.recordings` (nothing else in it imports this module); rosbags is
-imported inside :func:`write_recording`.
+imported inside the writing functions.
 """
 
 from __future__ import annotations
@@ -32,7 +37,23 @@ from mapkit.scans.scanner import ScannerModel
 if TYPE_CHECKING:
     from mapkit.occupancy.occmap import OccupancyMap
 
-__all__ = ["RecordingFrames", "laserscan_geometry", "write_recording"]
+__all__ = [
+    "INITIALPOSE_TOPIC",
+    "INITIALPOSE_TYPE",
+    "UNUSED_VARIANCE",
+    "RecordingFrames",
+    "laserscan_geometry",
+    "pose_covariance_6x6",
+    "write_initial_poses",
+    "write_recording",
+]
+
+#: The topic nav2's AMCL takes an initial pose from.
+INITIALPOSE_TOPIC = "/initialpose"
+INITIALPOSE_TYPE = "geometry_msgs/msg/PoseWithCovarianceStamped"
+#: Variance (m², rad²) written on the diagonal for z, roll and pitch, which a planar pose does
+#: not know: large, so nothing takes them for measured (AMCL reads x, y and yaw only).
+UNUSED_VARIANCE = 1e6
 
 
 @dataclass(frozen=True)
@@ -282,3 +303,124 @@ def _static_qos() -> dict[str, Any]:
         avoid_ros_namespace_conventions=False,
     )
     return {"offered_qos_profiles": [qos]}
+
+
+def pose_covariance_6x6(cov_xyyaw: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``(3, 3)`` covariance of ``[x_m, y_m, yaw_rad]`` -> the ``(36,)`` row-major covariance of a
+    ``geometry_msgs/msg/PoseWithCovariance`` (order x, y, z, rot x, rot y, rot z).
+
+    The x, y, yaw block goes to entries 0, 1, 5 / 6, 7, 11 / 30, 31, 35 (nav2's AMCL reads 0,
+    1, 6, 7 and 35), made exactly symmetric; z, roll and pitch are unknown: :data:`UNUSED_VARIANCE` on their
+    diagonal (14, 21, 28), zero elsewhere.
+    """
+    c = np.asarray(cov_xyyaw, dtype=np.float64)
+    if c.shape != (3, 3):
+        raise UsageError(f"a pose covariance must be (3, 3), got {c.shape}")
+    out = np.zeros((6, 6), dtype=np.float64)
+    idx = np.array([0, 1, 5])
+    out[np.ix_(idx, idx)] = 0.5 * (c + c.T)  # exactly symmetric: readers copy [1] and [6] apart
+    for k in (2, 3, 4):
+        out[k, k] = UNUSED_VARIANCE
+    return out.reshape(36)
+
+
+def write_initial_poses(
+    path: str | os.PathLike[str],
+    stamps_ns: NDArray[np.int64],
+    poses: NDArray[np.float64],
+    covariances: NDArray[np.float64],
+    *,
+    frame_id: str = "map",
+    topic: str = INITIALPOSE_TOPIC,
+    force: bool = False,
+) -> Path:
+    """Write pose fixes as one bare MCAP file of ``PoseWithCovarianceStamped`` on ``/initialpose``.
+
+    Args:
+        path: the output ``*.mcap`` (refused when it exists, unless ``force``).
+        stamps_ns: ``(N,)`` integer nanoseconds, non-decreasing, >= 0: the header stamps and
+            the log times (N may be 0: a bag with the connection and no message).
+        poses: ``(N, 3)`` finite ``[x_m, y_m, yaw_rad]`` of the robot base in ``frame_id``
+            (``T_map_base``); written with z 0 and a quaternion about z.
+        covariances: ``(N, 3, 3)`` finite covariance of each pose (x, y in m², yaw in rad²),
+            written as :func:`pose_covariance_6x6` lays it out.
+        frame_id: the header's frame (the map frame AMCL works in).
+        topic: the topic name.
+        force: replace an existing ``path``.
+
+    The file is built in a ``.NAME.*.partial`` directory beside ``path`` and renamed onto it
+    at the end, as :func:`write_recording` does. Raises :class:`UsageError` for bad arrays
+    and :class:`~mapkit.errors.OutputExistsError` for an existing ``path`` without ``force``.
+    """
+    from mapkit.fileio import check_writable, make_parent_dirs
+
+    out = Path(path).expanduser()
+    stamps = np.asarray(stamps_ns)
+    p = np.asarray(poses, dtype=np.float64)
+    cov = np.asarray(covariances, dtype=np.float64)
+    if stamps.ndim != 1 or not (np.issubdtype(stamps.dtype, np.integer) or stamps.size == 0):
+        raise UsageError(f"stamps_ns must be an (N,) integer array, got {stamps.dtype} {stamps.shape}")
+    n = stamps.shape[0]
+    if n and (int(stamps.min()) < 0 or not bool(np.all(np.diff(stamps) >= 0))):
+        raise UsageError("stamps_ns must be >= 0 and in time order")
+    if p.shape != (n, 3) or not np.isfinite(p).all():
+        raise UsageError(f"poses must be a finite ({n}, 3) array, got shape {p.shape}")
+    if cov.shape != (n, 3, 3) or not np.isfinite(cov).all():
+        raise UsageError(f"covariances must be a finite ({n}, 3, 3) array, got shape {cov.shape}")
+    if not (isinstance(frame_id, str) and frame_id.strip("/ ")):
+        raise UsageError("frame_id must be a non-empty name")
+    if not (isinstance(topic, str) and topic.strip("/ ")):
+        raise UsageError("topic must be a non-empty name")
+    if out.suffix != ".mcap":
+        raise UsageError(f"{out}: the poses are a bare MCAP file; name it *.mcap")
+    check_writable(out, force=force)
+    if out.is_dir():
+        raise UsageError(f"{out}: is a directory")
+    make_parent_dirs(out)
+
+    def fill(w: Any, ts: Any) -> None:
+        T = ts.types
+        conn = w.add_connection(topic, INITIALPOSE_TYPE, typestore=ts)
+        for i in range(n):
+            t = int(stamps[i])
+            qx, qy, qz, qw = _quat_yaw(float(p[i, 2]))
+            msg = T[INITIALPOSE_TYPE](
+                header=T["std_msgs/msg/Header"](
+                    stamp=T["builtin_interfaces/msg/Time"](sec=t // 1_000_000_000, nanosec=t % 1_000_000_000),
+                    frame_id=frame_id,
+                ),
+                pose=T["geometry_msgs/msg/PoseWithCovariance"](
+                    pose=T["geometry_msgs/msg/Pose"](
+                        position=T["geometry_msgs/msg/Point"](x=float(p[i, 0]), y=float(p[i, 1]), z=0.0),
+                        orientation=T["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
+                    ),
+                    covariance=pose_covariance_6x6(cov[i]),
+                ),
+            )
+            w.write(conn, t, ts.serialize_cdr(msg, INITIALPOSE_TYPE))
+
+    _write_bare_mcap(out, fill)
+    return out
+
+
+def _write_bare_mcap(out: Path, fill: Callable[[Any, Any], None]) -> None:
+    """Write a ROS 2 MCAP bag with ``fill(writer, typestore)`` in a temporary directory beside
+    ``out`` and move its one ``.mcap`` file onto ``out`` (atomic; nothing left on failure)."""
+    import shutil
+    import tempfile
+
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    try:
+        bagdir = tmp / "bag"
+        with Writer(bagdir, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+            fill(w, ts)
+        (single,) = sorted(bagdir.glob("*.mcap"))
+        with single.open("rb") as f:
+            os.fsync(f.fileno())
+        os.replace(single, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -1,0 +1,128 @@
+"""``mapkit localize``: every scan of a recording localized with nothing but the map."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from mapkit.cli.common import (
+    Parser,
+    add_run_options,
+    given_or_recorded,
+    help_formatter,
+    positive_int,
+    say,
+)
+
+__all__ = ["add_parser", "default_output"]
+
+EXAMPLES = """examples:
+  mapkit localize run.mcap                                  # the cleaned map in mapkit.yaml -> run_localized/
+  mapkit localize intel.mcap --map intel_clean.yaml -o out/intel
+  mapkit localize intel.mcap --map intel_clean.yaml --limit 50 -o try/ --force
+  mapkit localize intel.mcap --map intel_clean.yaml --calibration out/intel/calibration.json -o out/again
+  mapkit localize robot_bag/ --scan-topic /scan_front --base-frame base_footprint --threads 2 -o out/
+"""
+
+
+def default_output(bag: Path) -> Path:
+    """The output directory when ``-o`` is not given: ``BAGNAME_localized`` in the working directory."""
+    name = bag.expanduser().resolve().name or "recording"
+    stem = name[: -len(bag.suffix)] if bag.suffix in (".mcap", ".bag") else name
+    return Path(f"{stem}_localized")
+
+
+def _cmd_localize(args: argparse.Namespace) -> int:
+    from mapkit.localize.run import LocalizeOptions, format_summary, localize_recording
+
+    opts = LocalizeOptions(  # refuses --method net and other bad values before any work
+        method=args.method,
+        scan_topic=args.scan_topic,
+        base_frame=args.base_frame,
+        surface=args.surface,
+        calibration=args.calibration,
+        calibration_scans=args.calibration_scans,
+        threads=args.threads,
+        seed=args.seed,
+        limit=args.limit,
+    )
+    map_path = given_or_recorded(args.map, ("clean_map",), "map", "mapkit localize BAG --map map_clean.yaml")
+    out: Path = args.output if args.output is not None else default_output(args.bag)
+    res = localize_recording(
+        args.bag, map_path, out, options=opts, force=args.force, progress=not args.quiet, info=say
+    )
+    say(format_summary(res.summary, res.out_dir))
+    return 0
+
+
+def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
+    p = sub.add_parser(
+        "localize",
+        help="localize every scan of a recording in a map (no heading, no odometry, nothing trained)",
+        description="Localize every sensor_msgs/LaserScan of a recording (ROS 1 .bag, ROS 2 bag directory "
+        "or bare .mcap) in a map, from each scan alone: global correlative search over the map's free "
+        "space, refinement against the map, a score, and a decision (confident, ambiguous, or not "
+        "localized with a reason). The confident rule is calibrated first on synthetic scans of the map "
+        "(or loaded with --calibration). Ground truth in the recording is not needed and not used. "
+        "Writes one directory: poses.csv (one row per scan: pose, score, confident, ambiguous, runner-up, "
+        "covariance, reason), poses.tum (localized scans, for evo), initialpose.mcap (every localized "
+        "scan as geometry_msgs/PoseWithCovarianceStamped on /initialpose in the map frame, for nav2's "
+        "AMCL), calibration.json (reuse it with --calibration) and summary.json (counts, calibration, "
+        "timings, options).",
+        epilog=EXAMPLES,
+        formatter_class=help_formatter(),
+    )
+    p.add_argument("bag", type=Path, help="the recording (.bag, .mcap, ROS 2 bag directory)")
+    p.add_argument(
+        "--map", type=Path, help="map YAML to localize in (default: the cleaned map in mapkit.yaml)"
+    )
+    p.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        help="output directory (default: BAGNAME_localized in the working directory)",
+    )
+    p.add_argument("--force", action="store_true", help="replace an existing output directory")
+    add_run_options(p, "worker processes at most, one per 100 scans")
+    g = p.add_argument_group("recording")
+    g.add_argument("--scan-topic", help="LaserScan topic (default: the only one)")
+    g.add_argument(
+        "--base-frame",
+        default="base_link",
+        help="robot base frame in /tf_static; poses are of this frame (default %(default)s)",
+    )
+    g.add_argument(
+        "--limit", type=positive_int, metavar="N", help="localize only the first N scans (to try it)"
+    )
+    g2 = p.add_argument_group("localizing")
+    g2.add_argument(
+        "--method",
+        default="correlative",
+        metavar="METHOD",
+        help="correlative: global correlative matching in the map, the only method that needs no "
+        "heading (default %(default)s)",
+    )
+    g2.add_argument(
+        "--surface",
+        choices=["auto", "centre", "boundary"],
+        default="auto",
+        help="where the map's walls lie for refinement: centre of the occupied cells (maps made from "
+        "real scans), boundary (scans raycast by mapkit); auto: boundary for a recording of mapkit "
+        "simulate, else centre (default %(default)s)",
+    )
+    g2.add_argument(
+        "--calibration",
+        type=Path,
+        metavar="FILE",
+        help="reuse a calibration.json of an earlier run with the same map and scanner (default: "
+        "calibrate now)",
+    )
+    g2.add_argument(
+        "--calibration-scans",
+        type=positive_int,
+        default=400,
+        metavar="N",
+        help="synthetic scans of the map to calibrate the confident rule on, at least 20 "
+        "(default %(default)s)",
+    )
+    p.set_defaults(func=_cmd_localize)

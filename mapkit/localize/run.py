@@ -1,0 +1,531 @@
+"""Localize every scan of a recording with nothing but the map: what ``mapkit localize`` runs.
+
+:func:`localize_recording` reads the LaserScans of a bag (ground truth, if the bag has
+any, is not used), builds the correlative localizer for the map and the bag's scanner,
+calibrates its ``confident`` rule on synthetic scans of the map (or loads a saved
+calibration), localizes each scan (heading unknown) and writes one output directory,
+atomically (:func:`mapkit.fileio.atomic_directory`):
+
+* ``poses.csv``: one row per scan read, in the bag's order (:data:`POSES_CSV_COLUMNS`): the
+  best base pose ``T_map_base``, its score, ``confident``, ``ambiguous``, the runner-up (the
+  second distinct place) and its score, the best pose's covariance (x, y in m², yaw in
+  rad²), and ``reason``: empty fields and why, for a scan that was not localized;
+* ``poses.tum``: the localized scans' poses as TUM text (``stamp_s x y z qx qy qz qw``, for
+  evo), in time order;
+* ``initialpose.mcap``: every localized scan (confident or not: the ``confident`` column
+  and the covariance say how far to trust it) as a ``geometry_msgs/msg/PoseWithCovarianceStamped``
+  on ``/initialpose`` in the ``map`` frame, in time order, stamped with the scan
+  (:func:`mapkit.recordings.writer.write_initial_poses`); what nav2's AMCL takes;
+* ``calibration.json``: the :class:`~mapkit.localize.calibrate.Calibration` used (reuse it
+  with ``calibration=``);
+* ``summary.json``: counts (scans, localized, confident, ambiguous, not localized by
+  reason), the calibration's coverage and precision, timings and the options.
+
+Bad input (a missing or unreadable bag, a map without free space, a scanner with fewer
+beams than a scan needs returns, a calibration of another map or scanner, an existing
+output without ``force``) raises a one-line :class:`~mapkit.errors.MapkitError` before
+anything is written; the output is checked before any work.
+
+This module never imports :mod:`mapkit.evaluate` (the core does not depend on it).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from mapkit import __version__
+from mapkit.errors import MapkitError, UsageError
+from mapkit.localize.interface import Hypotheses
+
+if TYPE_CHECKING:
+    from mapkit.localize.calibrate import Calibration
+    from mapkit.scans.scanner import ScannerModel
+
+__all__ = [
+    "CALIBRATION_JSON",
+    "INITIALPOSE_MCAP",
+    "NET_REFUSAL",
+    "POSES_CSV",
+    "POSES_CSV_COLUMNS",
+    "POSES_TUM",
+    "SCANS_PER_WORKER",
+    "SUMMARY_JSON",
+    "LocalizeOptions",
+    "LocalizeResult",
+    "format_summary",
+    "localize_recording",
+    "poses_csv_text",
+    "reason_kind",
+    "tum_text",
+    "workers_for",
+]
+
+POSES_CSV = "poses.csv"
+POSES_TUM = "poses.tum"
+INITIALPOSE_MCAP = "initialpose.mcap"
+CALIBRATION_JSON = "calibration.json"
+SUMMARY_JSON = "summary.json"
+_SUMMARY_FORMAT = "mapkit-localize-summary/1"
+
+#: Columns of poses.csv, in order.
+POSES_CSV_COLUMNS: tuple[str, ...] = (
+    "stamp_ns",
+    "x_m",
+    "y_m",
+    "yaw_rad",
+    "score",
+    "confident",
+    "ambiguous",
+    "runner_up_x_m",
+    "runner_up_y_m",
+    "runner_up_yaw_rad",
+    "runner_up_score",
+    "cov_xx",
+    "cov_xy",
+    "cov_xyaw",
+    "cov_yy",
+    "cov_yyaw",
+    "cov_yawyaw",
+    "reason",
+)
+
+#: Why ``method="net"`` is refused.
+NET_REFUSAL = (
+    "a known-heading network cannot localize without a heading; the full-pose network comes in issue 11"
+)
+
+_SURFACES = ("auto", "centre", "boundary")
+
+#: A worker process costs about a second to start (it rebuilds the localizer's tables), so
+#: a run uses at most one worker per this many scans (calibration and localization apart).
+SCANS_PER_WORKER = 100
+
+
+def workers_for(n_scans: int, workers: int) -> int:
+    """Worker processes for ``n_scans`` scans: at most ``workers``, one per :data:`SCANS_PER_WORKER`."""
+    return max(1, min(workers, -(-n_scans // SCANS_PER_WORKER)))
+
+
+@dataclass(frozen=True)
+class LocalizeOptions:
+    """How :func:`localize_recording` reads and localizes.
+
+    Attributes:
+        method: ``"correlative"`` (the only method that needs nothing but the map).
+        scan_topic: the LaserScan topic (``None``: the bag's only one).
+        base_frame: the robot base frame; the laser mount is ``base_frame -> laser`` from
+            ``/tf_static`` (identity when absent). Poses are of this frame.
+        surface: the refinement's wall surface, ``auto`` (``boundary`` for a recording of
+            ``mapkit simulate``, else ``centre``), ``centre`` or ``boundary``.
+        calibration: a calibration file saved by an earlier run (same map and scanner);
+            ``None`` calibrates now on ``calibration_scans`` synthetic scans.
+        calibration_scans: synthetic scans of the calibration (at least 20).
+        threads: worker processes (``None``: :func:`mapkit.threads.choose_threads`).
+        seed: the calibration's random seed.
+        limit: localize only the first ``limit`` scans (``None``: all).
+    """
+
+    method: str = "correlative"
+    scan_topic: str | None = None
+    base_frame: str = "base_link"
+    surface: str = "auto"
+    calibration: Path | None = None
+    calibration_scans: int = 400
+    threads: int | None = None
+    seed: int = 0
+    limit: int | None = None
+
+    def __post_init__(self) -> None:
+        from mapkit.localize.setup import METHODS
+
+        if self.method == "net":
+            raise UsageError(f"--method net: {NET_REFUSAL}")
+        if self.method not in METHODS:
+            raise UsageError(f"unknown method {self.method!r} (known: {', '.join(METHODS)})")
+        if self.surface not in _SURFACES:
+            raise UsageError(f"surface must be auto, centre or boundary, got {self.surface!r}")
+        if not (isinstance(self.base_frame, str) and self.base_frame.strip("/ ")):
+            raise UsageError("the base frame must be a non-empty name")
+        checks = (
+            ("calibration_scans", 20, "the calibration needs at least 20 scans (--calibration-scans)"),
+            ("threads", 1, "threads must be a whole number >= 1"),
+            ("limit", 1, "limit must be a whole number of scans >= 1"),
+            ("seed", 0, "seed must be a whole number >= 0"),
+        )
+        for name, low, what in checks:
+            v = getattr(self, name)
+            if v is None and name in ("threads", "limit"):
+                continue
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise UsageError(f"{what}, got {v!r}")
+
+    def as_dict(self) -> dict[str, Any]:
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        d["calibration"] = None if self.calibration is None else str(self.calibration)
+        return d
+
+
+@dataclass(frozen=True, eq=False)
+class LocalizeResult:
+    """What :func:`localize_recording` did: the output directory and what is in it."""
+
+    out_dir: Path
+    files: tuple[str, ...]
+    summary: dict[str, Any]
+    stamp_ns: NDArray[np.int64] = field(repr=False)
+    """``(N,)`` the localized scans' stamps, in the bag's order."""
+    hypotheses: Hypotheses = field(repr=False)
+    calibration: Calibration = field(repr=False)
+
+
+# ------------------------------------------------------------------ the text outputs
+
+
+def _stamp_s(stamp_ns: int) -> str:
+    """Integer nanoseconds -> seconds with all nine decimals (``1234567890123`` -> ``1234.567890123``)."""
+    sign = "-" if stamp_ns < 0 else ""
+    s, ns = divmod(abs(int(stamp_ns)), 1_000_000_000)
+    return f"{sign}{s}.{ns:09d}"
+
+
+def tum_text(stamps_ns: ArrayLike, poses: ArrayLike) -> str:
+    """TUM trajectory text: ``(K,)`` integer stamps and ``(K, 3)`` finite ``[x_m, y_m, yaw_rad]``.
+
+    One ``stamp_s x y z qx qy qz qw`` line per pose (z 0, quaternion about z) after a ``#``
+    header line (evo skips it), in the order given.
+    """
+    t = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+    p = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    if p.shape[0] != t.shape[0]:
+        raise UsageError(f"{t.shape[0]} stamps for {p.shape[0]} poses")
+    if not np.isfinite(p).all():
+        raise UsageError("TUM poses must be finite")
+    half = 0.5 * p[:, 2]
+    lines = ["# timestamp tx ty tz qx qy qz qw"]
+    lines += [
+        f"{_stamp_s(s)} {x:.9f} {y:.9f} 0 0 0 {z:.12f} {w:.12f}"
+        for s, x, y, z, w in zip(
+            t.tolist(), p[:, 0].tolist(), p[:, 1].tolist(), np.sin(half).tolist(), np.cos(half).tolist(),
+            strict=True,
+        )
+    ]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def _num(v: float, spec: str) -> str:
+    return format(v, spec) if math.isfinite(v) else ""
+
+
+def poses_csv_text(stamps_ns: ArrayLike, hyp: Hypotheses) -> str:
+    """poses.csv (:data:`POSES_CSV_COLUMNS`): one row per scan of ``hyp``, in its order.
+
+    Booleans are ``true``/``false``; a value that does not exist (a scan not localized, no
+    runner-up) is an empty field; ``reason`` is empty for a localized scan.
+    """
+    t = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+    if t.shape[0] != hyp.n:
+        raise UsageError(f"{t.shape[0]} stamps for {hyp.n} scans")
+    n = hyp.n
+    best = hyp.best()
+    runner = hyp.poses[:, 1, :] if hyp.poses.shape[1] > 1 else np.full((n, 3), np.nan)
+    runner_score = hyp.scores[:, 1] if hyp.scores.shape[1] > 1 else np.full(n, np.nan)
+    cov = hyp.covariance if hyp.covariance is not None else np.full((n, 3, 3), np.nan)
+    confident = hyp.confident if hyp.confident is not None else np.zeros(n, dtype=bool)
+    ambiguous = hyp.ambiguous if hyp.ambiguous is not None else np.zeros(n, dtype=bool)
+    localized = hyp.localized()
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(POSES_CSV_COLUMNS)
+    cov_at = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+    for i in range(n):
+        ok = bool(localized[i])
+        row = [str(int(t[i]))]
+        row += [_num(float(v), ".6f") for v in best[i]] if ok else ["", "", ""]
+        row.append(_num(float(hyp.scores[i, 0]), ".6f") if ok else "")
+        row += ["true" if confident[i] else "false", "true" if ambiguous[i] else "false"]
+        has_runner = ok and bool(np.isfinite(runner[i]).all())
+        row += [_num(float(v), ".6f") for v in runner[i]] if has_runner else ["", "", ""]
+        row.append(_num(float(runner_score[i]), ".6f") if has_runner else "")
+        row += [_num(float(cov[i][a, b]), ".6e") if ok else "" for a, b in cov_at]
+        row.append("" if ok else (hyp.reason(i) or "not localized"))
+        w.writerow(row)
+    return buf.getvalue()
+
+
+def reason_kind(reason: str) -> str:
+    """A reason without its numbers, for counting: ``"too few returns (12 < 20)"`` ->
+    ``"too few returns"``, ``"nothing matches: ..."`` -> ``"nothing matches"``."""
+    return reason.split(" (")[0].split(":")[0].strip() or "not localized"
+
+
+# ------------------------------------------------------------------ the run
+
+
+def _json_safe(value: Any) -> Any:
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, np.generic):
+        return _json_safe(value.item())
+    return value
+
+
+def _pct(v: float) -> str:
+    return f"{100 * v:.1f} %" if math.isfinite(v) else "n/a"
+
+
+def _advance(bar: Any) -> Callable[[int], None]:
+    """A ``progress(n_done)`` callback that moves a tqdm bar to ``n_done``."""
+
+    def update(done: int) -> None:
+        bar.update(done - bar.n)
+
+    return update
+
+
+def _describe_scanner(s: ScannerModel) -> str:
+    mount = s.T_base_laser
+    return (
+        f"{s.name}: {s.beam_count} beams over {math.degrees(s.fov_rad):.1f} deg, "
+        f"{s.range_min_m:g}-{s.range_max_m:g} m, mount x {mount.x_m:g} m, y {mount.y_m:g} m, "
+        f"yaw {math.degrees(mount.yaw_rad):.1f} deg"
+    )
+
+
+def _describe_calibration(cal: Calibration, source: str) -> str:
+    reached = (
+        "reached"
+        if cal.reached
+        else "NOT reached: the strictest rule was taken, and a confident fix is right less often than that"
+    )
+    return (
+        f"{cal.n_scans} synthetic scans of the map ({source}): {_pct(cal.coverage)} flagged confident at "
+        f"precision {_pct(cal.precision)} (target {_pct(cal.target_precision)}: {reached}); rule: score >= "
+        f"{cal.rule.confident_score:.3f}, lead over the runner-up >= {cal.rule.confident_gap:.3f}"
+    )
+
+
+def _refuse_output_over_inputs(out: Path, inputs: list[Path]) -> None:
+    """Inputs are never overwritten: ``out`` (replaced with ``force``) must not be an input or
+    hold one."""
+    o = out.resolve()
+    for p in inputs:
+        r = p.resolve()
+        if r == o or o in r.parents:
+            raise UsageError(f"{out}: the output directory would replace the input {p}; choose another -o")
+
+
+def localize_recording(
+    bag: str | Path,
+    map_path: str | Path,
+    out_dir: str | Path,
+    *,
+    options: LocalizeOptions | None = None,
+    force: bool = False,
+    progress: bool = False,
+    info: Callable[[str], None] | None = None,
+) -> LocalizeResult:
+    """Localize every scan of ``bag`` in the map ``map_path``; write ``out_dir`` (module docstring).
+
+    Args:
+        bag: the recording (ROS 1 ``.bag``, ROS 2 bag directory, bare ``.mcap``).
+        map_path: the map YAML (map_server format).
+        out_dir: the output directory (made atomically; missing parents are made).
+        options: what to read and how to localize.
+        force: replace an existing ``out_dir``.
+        progress: tqdm bars on stderr for reading, calibration and localization.
+        info: called with one line for each thing used (bag, scanner, map, surface,
+            calibration).
+
+    Raises:
+        MapkitError: bad input (one line; nothing written).
+    """
+    from tqdm import tqdm
+
+    from mapkit.fileio import atomic_directory, check_writable
+    from mapkit.localize.calibrate import Calibration, CalibrationOptions
+    from mapkit.localize.decide import DecisionRule
+    from mapkit.localize.setup import prepare_localizer, surface_for
+    from mapkit.occupancy.occmap import load_map
+    from mapkit.recordings.laserscans import read_scans
+    from mapkit.recordings.trajectories import read_map_frame
+    from mapkit.recordings.writer import write_initial_poses
+    from mapkit.threads import choose_threads
+
+    t_start = time.perf_counter()
+    opts = options or LocalizeOptions()
+    out = Path(out_dir).expanduser()
+    bag_path, map_p = Path(bag).expanduser(), Path(map_path).expanduser()
+    say = info or (lambda _msg: None)
+    check_writable(out, force=force)
+    _refuse_output_over_inputs(
+        out, [bag_path, map_p] + ([Path(opts.calibration)] if opts.calibration else [])
+    )
+    m = load_map(map_p)
+    if opts.calibration is not None:  # refused early: before reading the bag
+        from mapkit.scans.synth import grid_sha256
+
+        if Calibration.load(opts.calibration).map_sha256 != grid_sha256(m):
+            raise MapkitError(f"{opts.calibration}: calibrated for another map (its grid checksum differs)")
+    scans = read_scans(bag_path, opts.scan_topic, base_frame=opts.base_frame, progress=progress)
+    n_total = len(scans)
+    n = n_total if opts.limit is None else min(n_total, opts.limit)
+    ranges = np.asarray(scans.ranges_m[:n], dtype=np.float64)
+    stamps = np.asarray(scans.stamp_ns[:n], dtype=np.int64)
+    scanner = scans.scanner
+    t_read = time.perf_counter()
+    say(
+        f"bag      {bag_path}: {scans.topic} (frame {scans.frame_id}), "
+        + (f"{n} of {n_total} scans (--limit)" if n < n_total else f"{n} scans")
+    )
+    say(f"scanner  {_describe_scanner(scanner)}")
+    say(f"map      {map_p}: {m.grid.shape[1]} x {m.grid.shape[0]} cells of {m.resolution_m:g} m")
+    need = DecisionRule().min_returns
+    if scanner.beam_count < need:
+        raise UsageError(
+            f"the scanner on {scans.topic} has {scanner.beam_count} beams; a scan needs at least "
+            f"{need} returns to be localized in a map, so none of its scans could be"
+        )
+    if n == 0:
+        raise UsageError(f"{bag_path}: no scans on {scans.topic} to localize")
+    simulated = read_map_frame(bag_path) is not None
+    surface = surface_for(opts.surface, simulated)
+    why = "given"
+    if opts.surface == "auto":
+        why = "auto: recorded by mapkit simulate" if simulated else "auto: a real recording"
+    say(f"method   {opts.method}, refinement surface {surface} ({why})")
+
+    workers = choose_threads(opts.threads)
+    cal_opts = None if opts.calibration is not None else CalibrationOptions(
+        n_scans=opts.calibration_scans, seed=opts.seed
+    )  # fmt: skip
+    with tqdm(
+        total=cal_opts.n_scans if cal_opts else 0, unit="scan", desc="calibrate",
+        disable=not progress or cal_opts is None, leave=False,
+    ) as bar:  # fmt: skip
+        loc, cal = prepare_localizer(
+            m, scanner, surface=surface, calibration=opts.calibration, calibration_options=cal_opts,
+            workers=workers_for(cal_opts.n_scans if cal_opts else 0, workers),
+            progress=_advance(bar),
+        )  # fmt: skip
+    source = f"loaded from {opts.calibration}" if opts.calibration is not None else "calibrated now"
+    say(f"calibration {_describe_calibration(cal, source)}")
+    t_prepare = time.perf_counter()
+
+    loc_workers = workers_for(n, workers)
+    with tqdm(total=n, unit="scan", desc="localize", disable=not progress, leave=False) as bar:
+        hyp = loc.localize_parallel(ranges, workers=loc_workers, progress=_advance(bar))
+    t_localize = time.perf_counter()
+
+    localized = hyp.localized()
+    assert hyp.confident is not None and hyp.ambiguous is not None and hyp.covariance is not None
+    reasons: dict[str, int] = {}
+    for i in np.flatnonzero(~localized).tolist():
+        kind = reason_kind(hyp.reason(i))
+        reasons[kind] = reasons.get(kind, 0) + 1
+    loc_idx = np.flatnonzero(localized)
+    loc_idx = loc_idx[np.argsort(stamps[loc_idx], kind="stable")]  # time order
+    files = (POSES_CSV, POSES_TUM, INITIALPOSE_MCAP, CALIBRATION_JSON, SUMMARY_JSON)
+    summary: dict[str, Any] = {
+        "format": _SUMMARY_FORMAT,
+        "mapkit_version": __version__,
+        "bag": str(bag_path),
+        "topic": scans.topic,
+        "frame_id": scans.frame_id,
+        "stamp_source": scans.stamp_source,
+        "map": str(map_p),
+        "map_sha256": cal.map_sha256,
+        "scanner": {
+            "name": scanner.name,
+            "beams": scanner.beam_count,
+            "fov_deg": math.degrees(scanner.fov_rad),
+            "range_min_m": scanner.range_min_m,
+            "range_max_m": scanner.range_max_m,
+            "T_base_laser": scanner.T_base_laser.as_array().tolist(),
+        },
+        "method": opts.method,
+        "surface": surface,
+        "simulated_recording": simulated,
+        "counts": {
+            "scans_in_topic": n_total,
+            "scans": n,
+            "localized": int(localized.sum()),
+            "confident": int(hyp.confident.sum()),
+            "ambiguous": int(hyp.ambiguous.sum()),
+            "not_localized": int(n - localized.sum()),
+            "not_localized_reasons": reasons,
+        },
+        "calibration": {
+            "source": "calibrated" if opts.calibration is None else str(opts.calibration),
+            "n_scans": cal.n_scans,
+            "coverage": cal.coverage,
+            "precision": cal.precision,
+            "correct": cal.correct,
+            "target_precision": cal.target_precision,
+            "reached": cal.reached,
+            "confident_score": cal.rule.confident_score,
+            "confident_gap": cal.rule.confident_gap,
+        },
+        "timings": {},
+        "options": {**opts.as_dict(), "force": force},
+        "files": list(files),
+    }
+    with atomic_directory(out, force=force) as tmp:
+        (tmp / POSES_CSV).write_text(poses_csv_text(stamps, hyp), encoding="utf-8")
+        best = hyp.best()
+        (tmp / POSES_TUM).write_text(tum_text(stamps[loc_idx], best[loc_idx]), encoding="utf-8")
+        write_initial_poses(
+            tmp / INITIALPOSE_MCAP, stamps[loc_idx], best[loc_idx], hyp.covariance[loc_idx], frame_id="map"
+        )
+        cal.save(tmp / CALIBRATION_JSON)
+        t_end = time.perf_counter()
+        summary["timings"] = {
+            "total_s": t_end - t_start,
+            "read_s": t_read - t_start,
+            "prepare_s": t_prepare - t_read,
+            "localize_s": t_localize - t_prepare,
+            "ms_per_scan": 1000.0 * (t_end - t_start) / n,
+            "localize_ms_per_scan": 1000.0 * (t_localize - t_prepare) / n,
+            "workers": loc_workers,
+            "threads": workers,
+        }
+        (tmp / SUMMARY_JSON).write_text(json.dumps(_json_safe(summary), indent=2) + "\n", encoding="utf-8")
+    return LocalizeResult(out, files, summary, stamps, hyp, cal)
+
+
+def format_summary(summary: dict[str, Any], out_dir: Path | None = None) -> str:
+    """What a run found, in a few lines: counts, reasons, time per scan (and where it wrote)."""
+    c, t = summary["counts"], summary["timings"]
+    n = max(int(c["scans"]), 1)
+    lines = [
+        f"localized {c['localized']} of {c['scans']} scans ({_pct(c['localized'] / n)}): "
+        f"{c['confident']} confident ({_pct(c['confident'] / n)}), {c['ambiguous']} ambiguous, "
+        f"{c['not_localized']} not localized"
+        + (
+            " (" + ", ".join(f"{k}: {v}" for k, v in sorted(c["not_localized_reasons"].items())) + ")"
+            if c["not_localized_reasons"]
+            else ""
+        ),
+        f"time     {t['total_s']:.1f} s, {t['ms_per_scan']:.1f} ms per scan in all "
+        f"(localizing {t['localize_ms_per_scan']:.1f} ms per scan on {t['workers']} "
+        f"worker{'s' if t['workers'] != 1 else ''})",
+    ]
+    if out_dir is not None:
+        lines.append(f"wrote    {out_dir}/ ({', '.join(summary['files'])})")
+    return "\n".join(lines)
