@@ -1,4 +1,5 @@
-"""`evaluate BAG`: localize a recording's scans with a trained model and report against ground truth."""
+"""`evaluate BAG`: localize a recording's scans (a trained model, or the map alone) and report
+against ground truth."""
 
 from __future__ import annotations
 
@@ -7,28 +8,74 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from mapkit.cli.common import Parser, given_or_recorded, help_formatter, run, say
+from mapkit.cli.common import (
+    Parser,
+    given_or_recorded,
+    help_formatter,
+    non_negative_int,
+    positive_int,
+    run,
+    say,
+)
 from mapkit.errors import UsageError
 
 EXAMPLES = """examples:
   evaluate run.mcap                                        # the model in mapkit.yaml, its map; report/ here
   evaluate intel.mcap --model intel.pt --map intel_clean.yaml -o report/intel
+  evaluate intel.mcap --map intel_clean.yaml -o report/corr   # correlative: no model, heading unknown
+  evaluate sim.mcap --map apt.yaml --calibration-scans 100 -o report/sim
+  evaluate intel.mcap --map intel_clean.yaml --calibration out/intel/calibration.json -o report/again
   evaluate robot_bag/ --scan-topic /scan_front --gt-topic /amcl_pose --max-dt 0.1 -o report/amcl
   evaluate run.bag --gt-topic /tf --gt-frame map -o report/tf --force
+
+method: --method net (the network from mapkit train) when --model is given or when neither
+--model nor --map is (the model recorded in mapkit.yaml, as before); --method correlative
+(global correlative matching in the map, nothing trained) when --map is given without --model.
 """
+
+#: Options that only the correlative method takes: (attribute, flag).
+_CORRELATIVE_ONLY = (
+    ("surface", "--surface"),
+    ("calibration", "--calibration"),
+    ("calibration_scans", "--calibration-scans"),
+)
+
+
+def pick_method(method: str | None, model: Path | None, map_path: Path | None) -> str:
+    """The method of ``evaluate``: ``--method`` when given, else ``net`` when ``--model`` is given
+    or neither ``--model`` nor ``--map`` is (the model in mapkit.yaml), else ``correlative``."""
+    if method is not None:
+        return method
+    return "net" if model is not None or map_path is None else "correlative"
 
 
 def _cmd(args: argparse.Namespace) -> int:
     from mapkit.evaluate.report import format_summary
     from mapkit.evaluate.run import EvaluateOptions, evaluate_recording
 
-    model = given_or_recorded(args.model, ("model",), "model", "evaluate BAG --model model.pt")
-    map_path = args.map  # None: the map the model was trained on (recorded in the checkpoint)
+    method = pick_method(args.method, args.model, args.map)
+    model: Path | None = None
+    map_path: Path | None = args.map
+    if method == "net":
+        given = [flag for attr, flag in _CORRELATIVE_ONLY if getattr(args, attr) is not None]
+        if given:
+            raise UsageError(f"{', '.join(given)}: only for --method correlative")
+        model = given_or_recorded(
+            args.model, ("model",), "model", "--method net needs one: evaluate BAG --model model.pt"
+        )
+        # map_path None: the map the model was trained on (recorded in the checkpoint)
+    else:
+        if args.model is not None:
+            raise UsageError("--model is for --method net; the correlative method needs only --map")
+        map_path = given_or_recorded(
+            args.map, ("clean_map",), "map", "--method correlative needs one: evaluate BAG --map map.yaml"
+        )
     if args.batch_size < 1:
         raise UsageError(f"--batch-size must be >= 1, got {args.batch_size}")
     if args.threads is not None and args.threads < 1:
         raise UsageError(f"--threads must be >= 1, got {args.threads}")
     opts = EvaluateOptions(
+        method=method,
         scan_topic=args.scan_topic,
         gt_topic=args.gt_topic,
         gt_frame=args.gt_frame,
@@ -40,12 +87,16 @@ def _cmd(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         threads=args.threads,
         check_map=not args.ignore_map_mismatch,
+        surface=args.surface or "auto",
+        calibration=args.calibration,
+        calibration_scans=args.calibration_scans or 400,
+        seed=args.seed,
     )
 
     def warn(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
-    say(f"bag     {args.bag}\nmodel   {model}")
+    say(f"bag     {args.bag}" + (f"\nmodel   {model}" if model is not None else ""))
     rep = evaluate_recording(
         args.bag,
         model,
@@ -65,9 +116,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = Parser(
         prog="evaluate",
         description="Localize every scan of a recorded bag (ROS 1 .bag, ROS 2 bag directory with SQLite "
-        "or MCAP, or a bare .mcap file) with a model from `mapkit train`, compare with the ground truth "
+        "or MCAP, or a bare .mcap file) with a model from `mapkit train` (--method net) or with nothing "
+        "but the map (--method correlative: global correlative matching, refinement, a score and a "
+        "calibrated confident flag; heading unknown), compare with the ground truth "
         "in the bag, and write a report directory: summary.json, errors.csv, trajectory_est.tum and "
-        "trajectory_gt.tum (for evo), pictures and index.html. Ground truth: a PoseStamped, "
+        "trajectory_gt.tum (for evo), pictures and index.html (correlative: also the confidence "
+        "figures, precision_coverage.png and worst_hypotheses.png). Ground truth: a PoseStamped, "
         "PoseWithCovarianceStamped or Odometry topic, or the /tf chain from --gt-frame to the laser; "
         "found automatically unless --gt-topic is given. Poses recorded in the source map's frame are "
         "carried into a cleaned map's frame with the transform `mapkit clean` stored; a recording from "
@@ -77,12 +131,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("bag", type=Path, help="the recording (.bag, .mcap, ROS 2 bag directory)")
     p.add_argument(
-        "--model", type=Path, help="checkpoint from mapkit train (default: the one in mapkit.yaml)"
+        "--model",
+        type=Path,
+        help="checkpoint from mapkit train, for --method net (default: the one in mapkit.yaml)",
     )
     p.add_argument(
         "--map",
         type=Path,
-        help="the map YAML to evaluate in (default: the one the model was trained on)",
+        help="the map YAML to evaluate in (default: net: the one the model was trained on; "
+        "correlative: the cleaned map in mapkit.yaml)",
     )
     p.add_argument(
         "-o", "--output", type=Path, default=Path("report"), help="report directory (default %(default)s)"
@@ -112,11 +169,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g2 = p.add_argument_group("localizing")
     g2.add_argument(
+        "--method",
+        choices=["net", "correlative"],
+        help="net: the pose network from mapkit train (needs --model or one in mapkit.yaml); correlative: "
+        "global correlative matching in the map, nothing trained (default: net when --model is given or "
+        "neither --model nor --map is, correlative when --map is given without --model)",
+    )
+    g2.add_argument(
         "--heading",
         choices=["auto", "gt", "model"],
         default="auto",
-        help="gt: rotate each scan with the ground-truth yaw (the paper's known heading); model: the model "
-        "estimates it; auto: what the model needs (default)",
+        help="gt: the ground-truth yaw is given (net: each scan rotated with it, the paper's known "
+        "heading; correlative: the search looks near it); model: estimated from the scan; auto: what "
+        "the method needs: estimated (heading unknown) for every method that can, gt for a network "
+        "trained with the heading known (default)",
     )
     g2.add_argument(
         "--device",
@@ -128,12 +194,40 @@ def build_parser() -> argparse.ArgumentParser:
         "--batch-size", type=int, default=256, help="scans per inference call (default %(default)s)"
     )
     g2.add_argument(
-        "--threads", type=int, help="torch CPU threads for batched inference (default: the idle cores)"
+        "--threads",
+        type=int,
+        help="net: torch CPU threads for batched inference; correlative: worker processes at most, one "
+        "per 100 scans (default: the idle cores)",
     )
     g2.add_argument(
         "--ignore-map-mismatch",
         action="store_true",
         help="evaluate even when the model was trained on another map (a warning instead of an error)",
+    )
+    g3 = p.add_argument_group("correlative method")
+    g3.add_argument(
+        "--surface",
+        choices=["auto", "centre", "boundary"],
+        help="where the map's walls lie for refinement: centre of the occupied cells (maps made from "
+        "real scans), boundary (scans raycast by mapkit); auto: boundary for a recording of mapkit "
+        "simulate, else centre (default auto)",
+    )
+    cal = g3.add_mutually_exclusive_group()
+    cal.add_argument(
+        "--calibration",
+        type=Path,
+        metavar="FILE",
+        help="reuse a calibration.json (from mapkit localize) of the same map and scanner (default: "
+        "calibrate the confident rule now)",
+    )
+    cal.add_argument(
+        "--calibration-scans",
+        type=positive_int,
+        metavar="N",
+        help="synthetic scans of the map to calibrate the confident rule on, at least 20 (default 400)",
+    )
+    g3.add_argument(
+        "--seed", type=non_negative_int, default=0, help="seed of the calibration scans (default %(default)s)"
     )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd)

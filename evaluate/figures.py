@@ -7,7 +7,12 @@
   training writes as ``model.worst.png``);
 * :func:`error_cdf_png`: cumulative distribution of the errors, success thresholds marked;
 * :func:`error_over_time_png`: error per scan over the recording;
-* :func:`error_heatmap_png`: mean error per cell over the map.
+* :func:`error_heatmap_png`: mean error per cell over the map;
+* :func:`precision_coverage_png` (a localizer that decides): precision against coverage as
+  a score threshold moves, the calibrated rule marked;
+* :func:`worst_hypotheses_png` (a localizer that decides): small multiples of the worst
+  scans, each cropped around its ground truth, with the best pose, the runner-up and the
+  scan's endpoints at the best pose over the map.
 
 The map is drawn in metres in the map frame by :func:`mapkit.train.plots.map_figure`, the
 one map background of the training and evaluation pictures. matplotlib is imported only
@@ -26,12 +31,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from mapkit.evaluate.metrics import EvaluationSummary, ScanResults, SuccessRate
+from mapkit.evaluate.metrics import EvaluationSummary, ScanResults, SuccessRate, reason_kind
 from mapkit.occupancy.occmap import OccupancyMap
+from mapkit.scans.scanner import ScannerModel
 from mapkit.train.plots import (
     WORST_FRACTION,
     legend_below,
     map_figure,
+    map_rgb,
     png_bytes,
     worst_arrows_figure,
 )
@@ -48,8 +55,14 @@ __all__ = [
     "error_over_time_png",
     "heatmap_cell_m",
     "map_trajectory_png",
+    "precision_coverage_png",
     "worst_estimates_png",
+    "worst_hypotheses_png",
+    "worst_scans",
 ]
+
+#: Scans drawn by :func:`worst_hypotheses_png`.
+WORST_HYPOTHESES = 6
 
 _GT_COLOR = "#1f77b4"
 _SKIP_COLORS = ("#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf")
@@ -109,7 +122,20 @@ def map_trajectory_png(
     ax.plot(
         gt[order, 0], gt[order, 1], color=_GT_COLOR, lw=1.1, alpha=0.75, label="ground-truth path", zorder=2
     )
-    skipped = ~loc & np.isfinite(gt).all(axis=1)
+    has_gt = np.isfinite(gt).all(axis=1)
+    missed = results.not_localized & has_gt
+    if missed.any():
+        ax.scatter(
+            gt[missed, 0],
+            gt[missed, 1],
+            marker="x",
+            s=22,
+            c="#d62728",
+            lw=1.2,
+            zorder=3,
+            label=f"not localized ({int(missed.sum())}, at its ground truth)",
+        )
+    skipped = ~results.evaluated & has_gt
     if skipped.any():
         ax.scatter(
             gt[skipped, 0],
@@ -304,7 +330,13 @@ def error_over_time_png(
     if heading:
         abs_deg = np.abs(results.heading_error_deg)
         panels.append((axes[1], abs_deg, summary.heading_success, "|heading error| (°)"))
+    missed = results.not_localized_reasons
+    why = [
+        r or (f"not localized: {reason_kind(m)}" if m else "")
+        for r, m in zip(results.skip_reasons, missed, strict=True)
+    ]
     reasons = [r for r, _ in summary.counts.skipped_reasons]
+    reasons += [f"not localized: {r}" for r, _ in summary.counts.not_localized_reasons]
     for ax, values, rates, label in panels:
         v = values[loc_sorted]
         tt = t_s[loc_sorted]
@@ -333,7 +365,7 @@ def error_over_time_png(
             )
         trans = blended_transform_factory(ax.transData, ax.transAxes)
         for i, reason in enumerate(reasons):
-            sel = np.array([s == reason for s in results.skip_reasons])
+            sel = np.array([s == reason for s in why])
             n_sel = int(sel.sum())
             ax.plot(
                 t_s[sel],
@@ -344,7 +376,9 @@ def error_over_time_png(
                 ms=9,
                 mew=1.2,
                 color=_SKIP_COLORS[i % len(_SKIP_COLORS)],
-                label=f"skipped: {reason} ({n_sel})",
+                label=f"{reason} ({n_sel})"
+                if reason.startswith("not localized")
+                else f"skipped: {reason} ({n_sel})",
             )
         ax.set_yscale("log")
         _plain_log_ticks(ax.yaxis)
@@ -420,6 +454,265 @@ def error_heatmap_png(
         f"Mean position error per {cell_m:g} m × {cell_m:g} m cell, by ground-truth position"
         f"{_title_suffix(name)}\n{int((count > 0).sum())} cells, median {int(np.median(count[count > 0]))} "
         f"scans per cell; overall mean {summary.position_error_m.mean:.3f} m",
+        fontsize=10,
+    )
+    return png_bytes(fig)
+
+
+# --------------------------------------------------------------------------- confidence
+
+
+def precision_coverage_png(
+    results: ScanResults, summary: EvaluationSummary, *, name: str | None = None
+) -> bytes:
+    """PNG: precision against coverage as the score threshold moves (left), and both against the
+    threshold (right); the calibrated confident rule on this recording and on its synthetic
+    scans marked. Needs ``summary.confidence`` (a localizer that decides)."""
+    from matplotlib.figure import Figure
+
+    conf = summary.confidence
+    if conf is None:
+        raise ValueError("precision_coverage_png needs the confidence figures of a localizer that decides")
+    curve = conf.curve
+    fig = Figure(figsize=(12.0, 4.8), layout="constrained")
+    ax, ax2 = fig.subplots(1, 2)
+    what = f"≤ {conf.success_m:g} m" + (f" and {conf.success_deg:g}°" if conf.success_deg is not None else "")
+    cal = conf.calibration
+    target = cal.target_precision if cal is not None else 0.995
+    lows = [target]
+    if curve.threshold.size:
+        cov, prec = np.r_[0.0, curve.coverage], np.r_[curve.precision[0], curve.precision]
+        ax.step(100 * cov, 100 * prec, where="post", color=_GT_COLOR, lw=1.8, label="score ≥ threshold")
+        lows.append(float(curve.precision.min()))
+        ax2.step(
+            curve.threshold, 100 * curve.coverage, where="post", color="#2ca02c", lw=1.6, label="coverage"
+        )
+        ax2.step(
+            curve.threshold, 100 * curve.precision, where="post", color=_GT_COLOR, lw=1.6, label="precision"
+        )
+    else:
+        ax.text(0.5, 0.5, "no scores", transform=ax.transAxes, ha="center", va="center")
+    if math.isfinite(conf.precision):
+        lows.append(conf.precision)
+        ax.plot(
+            [100 * conf.coverage],
+            [100 * conf.precision],
+            marker="*",
+            ms=15,
+            color="#d62728",
+            ls="",
+            zorder=5,
+            label=f"calibrated rule, this recording: {100 * conf.coverage:.1f} % at "
+            f"{100 * conf.precision:.1f} %",
+        )
+    if cal is not None:
+        lows.append(cal.precision)
+        ax.plot(
+            [100 * cal.coverage],
+            [100 * cal.precision],
+            marker="D",
+            ms=8,
+            mfc="none",
+            mec="#9467bd",
+            mew=1.8,
+            ls="",
+            zorder=5,
+            label=f"calibration, {cal.n_scans} synthetic scans: {100 * cal.coverage:.1f} % at "
+            f"{100 * cal.precision:.1f} %",
+        )
+        ax2.axvline(
+            cal.confident_score,
+            color="#d62728",
+            lw=1.0,
+            ls="--",
+            label=f"calibrated score ≥ {cal.confident_score:.3f}",
+        )
+    ax.axhline(100 * target, color="#555555", lw=0.8, ls=":", label=f"target precision {100 * target:.1f} %")
+    lo = max(0.0, min(lows) * 100 - 2.0)
+    ax.set_xlim(0, 101)
+    ax.set_ylim(lo, 100.5)
+    ax.set_xlabel("coverage: share of the evaluated scans flagged (%)")
+    ax.set_ylabel(f"precision: flagged scans {what} (%)")
+    ax.grid(True, alpha=0.25)
+    ax.legend(loc="lower left", fontsize=8)
+    ax.set_title("Precision against coverage", fontsize=10)
+    if curve.threshold.size:
+        left = float(curve.threshold.min())
+        if cal is not None:
+            left = min(left, cal.confident_score)
+        ax2.set_xlim(max(0.0, left - 0.03), 1.0)
+    ax2.set_xlabel("score threshold (share of beams the best pose explains)")
+    ax2.set_ylabel("%")
+    ax2.set_ylim(0, 102)
+    ax2.grid(True, alpha=0.25)
+    ax2.legend(loc="lower left", fontsize=8)
+    ax2.set_title("Coverage and precision against the threshold", fontsize=10)
+    fig.suptitle(
+        f"Confidence{_title_suffix(name)}: {conf.confident} of {conf.evaluated} scans confident, "
+        f"{conf.ambiguous} ambiguous",
+        fontsize=11,
+    )
+    return png_bytes(fig)
+
+
+def worst_scans(results: ScanResults, count: int = WORST_HYPOTHESES) -> NDArray[np.int64]:
+    """Indices of up to ``count`` localized scans with the largest position error, largest first."""
+    err = results.error_m
+    idx = np.flatnonzero(results.localized & np.isfinite(err))
+    order = np.argsort(-err[idx], kind="stable")[:count]
+    return idx[order].astype(np.int64)
+
+
+def _draw_map(ax: Axes, m: OccupancyMap) -> None:
+    """The map image in metres in the map frame on ``ax`` (as :func:`mapkit.train.plots.map_figure`)."""
+    from matplotlib.transforms import Affine2D
+
+    rgb = map_rgb(m)
+    o = m.origin
+    w_m, h_m = m.width_px * m.resolution_m, m.height_px * m.resolution_m
+    im = ax.imshow(rgb, extent=(0.0, w_m, 0.0, h_m), origin="upper", interpolation="nearest", zorder=0)
+    im.set_transform(Affine2D().rotate(o.yaw_rad).translate(o.x_m, o.y_m) + ax.transData)
+    ax.set_facecolor("#cdcdcd")
+
+
+def _endpoints_at(
+    pose: NDArray[np.float64], ranges_m: NDArray[np.float64], scanner: ScannerModel
+) -> NDArray[np.float64]:
+    """``(M, 2)`` map-frame endpoints of the beams with a return of one scan ``(B,)`` taken from
+    the base pose ``[x_m, y_m, yaw_rad]``."""
+    from mapkit.geometry import se2_compose
+    from mapkit.localize.score import no_return_mask
+
+    laser = se2_compose(pose[None, :], scanner.T_base_laser.as_array()[None, :])[0]
+    ok = ~no_return_mask(ranges_m, scanner)
+    a = scanner.angles_array()[ok] + laser[2]
+    r = ranges_m[ok]
+    return np.stack([laser[0] + r * np.cos(a), laser[1] + r * np.sin(a)], axis=1)
+
+
+def _pose_arrow(
+    ax: Axes,
+    pose: NDArray[np.float64],
+    length_m: float,
+    color: str,
+    label: str,
+    *,
+    ls: str = "-",
+    ring: bool = False,
+    lw: float = 1.8,
+    zorder: int = 6,
+) -> None:
+    """A pose as a dot (``ring``: a wide hollow circle, visible under another pose) and an arrow
+    along its yaw."""
+    x, y, yaw = (float(v) for v in pose)
+    if not math.isfinite(yaw):
+        yaw = 0.0
+        length_m = 0.0
+    if ring:
+        ax.plot([x], [y], "o", ms=11, mfc="none", mec=color, mew=2.2, zorder=zorder, label=label)
+    else:
+        ax.plot([x], [y], "o", ms=5, color=color, zorder=zorder, label=label)
+    if length_m > 0:
+        ax.annotate(
+            "",
+            xy=(x + length_m * math.cos(yaw), y + length_m * math.sin(yaw)),
+            xytext=(x, y),
+            arrowprops={"arrowstyle": "-|>", "color": color, "lw": lw, "ls": ls, "mutation_scale": 12},
+            zorder=zorder,
+        )
+
+
+def worst_hypotheses_png(
+    results: ScanResults,
+    m: OccupancyMap,
+    summary: EvaluationSummary,
+    *,
+    ranges_m: Any = None,
+    scanner: ScannerModel | None = None,
+    name: str | None = None,
+    count: int = WORST_HYPOTHESES,
+    half_width_m: float = 3.0,
+) -> bytes:
+    """PNG: small multiples of the ``count`` localized scans with the largest position error,
+    each cropped around its ground truth (``half_width_m`` on each side, widened to hold the
+    best pose and a runner-up within 8 m): ground truth, best and runner-up as arrows, the
+    scan's endpoints at the best pose (when ``ranges_m (N, B)`` and ``scanner`` are given)."""
+    from matplotlib.figure import Figure
+
+    dec = results.decisions
+    worst = worst_scans(results, count)
+    k = max(1, worst.size)
+    ncols = min(3, k)
+    nrows = -(-k // ncols)
+    fig = Figure(figsize=(4.2 * ncols, 5.0 * nrows + 0.8), layout="constrained")
+    axes = fig.subplots(nrows, ncols, squeeze=False).reshape(-1)
+    ranges = None if ranges_m is None or scanner is None else np.asarray(ranges_m, dtype=np.float64)
+    t0 = int(results.stamps_ns.min())
+    err_deg = results.heading_error_deg
+    for ax in axes[worst.size :]:
+        ax.set_axis_off()
+    if worst.size == 0:
+        axes[0].text(0.5, 0.5, "no localized scan", transform=axes[0].transAxes, ha="center")
+    for rank, (ax, i) in enumerate(zip(axes, worst.tolist(), strict=False), start=1):
+        gt = results.gt_poses[i]
+        best = results.est_poses[i].copy()
+        if not math.isfinite(best[2]):  # heading from ground truth: drawn along it
+            best[2] = gt[2]
+        runner = dec.runner_up_poses[i] if dec is not None else np.full(3, np.nan)
+        pts = [gt[:2] - half_width_m, gt[:2] + half_width_m]
+        notes = []
+        for what, pose in (("best", best), ("runner-up", runner)):
+            if not np.isfinite(pose[:2]).all():
+                continue
+            d = float(np.hypot(*(pose[:2] - gt[:2])))
+            if d <= 8.0 or what == "best":
+                pts += [pose[:2] - 0.6, pose[:2] + 0.6]
+            else:
+                notes.append(f"{what} {d:.1f} m away, off view")
+        lo, hi = np.min(pts, axis=0), np.max(pts, axis=0)
+        centre, half = (lo + hi) / 2, float((hi - lo).max()) / 2
+        _draw_map(ax, m)
+        if ranges is not None and scanner is not None:
+            e = _endpoints_at(best, ranges[i], scanner)
+            ax.scatter(
+                e[:, 0], e[:, 1], s=3, c="#d62728", lw=0, alpha=0.8, zorder=4, label="scan at the best pose"
+            )
+        arrow = 0.12 * half
+        _pose_arrow(ax, gt, 1.4 * arrow, "#2ca02c", "ground truth", ring=True, lw=3.2, zorder=5)
+        _pose_arrow(ax, best, arrow, "#d62728", "best")
+        if np.isfinite(runner).all():
+            _pose_arrow(ax, runner, arrow, "#1f77b4", "runner-up", ls="--")
+        ax.set_xlim(centre[0] - half, centre[0] + half)
+        ax.set_ylim(centre[1] - half, centre[1] + half)
+        ax.set_box_aspect(1.0)  # square limits in a square box: equal scale
+        ax.tick_params(labelsize=7)
+        head = f", {abs(float(err_deg[i])):.1f}°" if math.isfinite(float(err_deg[i])) else ""
+        line2 = ""
+        if dec is not None:
+            flags = [f for f, on in (("confident", dec.confident[i]), ("ambiguous", dec.ambiguous[i])) if on]
+            ru = dec.runner_up_score[i]
+            line2 = f"\nscore {dec.score[i]:.2f}" + (f", runner-up {ru:.2f}" if math.isfinite(ru) else "")
+            line2 += f" · {', '.join(flags) or 'not confident'}"
+        if notes:
+            line2 += "\n" + "; ".join(notes)
+        t_s = (int(results.stamps_ns[i]) - t0) * 1e-9
+        ax.set_title(
+            f"#{rank}: t = {t_s:.1f} s, error {results.error_m[i]:.2f} m{head}{line2}",
+            fontsize=8.5,
+        )
+    if worst.size:
+        handles, labels = axes[0].get_legend_handles_labels()
+        fig.legend(
+            handles,
+            labels,
+            loc="outside lower center",
+            ncols=len(labels),
+            fontsize=8.5,
+            frameon=False,
+            markerscale=1.5,
+        )
+    fig.suptitle(
+        f"Worst {worst.size} scans by position error{_title_suffix(name)}\n{_stats_line(summary)}",
         fontsize=10,
     )
     return png_bytes(fig)

@@ -8,16 +8,29 @@ whose ``to_dict()`` is the metrics part of ``summary.json``.
 
 Definitions
 -----------
-* A scan is **read** when it is in the input, **localized** when its skip reason is ``""``
-  (it has ground truth and an estimate) and **skipped** otherwise; the reasons are counted.
+* A scan is **read** when it is in the input; **skipped** when it has a skip reason (no
+  ground truth: it is not evaluated at all); **evaluated** otherwise. An evaluated scan is
+  **localized** when it has an estimate, and **not localized** when the localizer gave it
+  no pose (its reason, e.g. ``"too few returns (12 < 20)"``, is in
+  :attr:`LocalizerDecisions.reasons`); both kinds of reasons are counted.
 * Position error: Euclidean distance in the map frame between estimated and ground-truth
   ``(x, y)``, in metres. Statistics (:class:`ErrorStats`) are over the localized scans.
 * Heading error: ``wrap(est_yaw - gt_yaw)`` in degrees, in ``[-180, 180)``; its statistics
   are over the absolute value. Only when the model estimates heading (heading mode other
   than ``"gt"``); with ``"gt"`` the heading came from ground truth and there is nothing to
   measure.
-* Success rate within a threshold: the fraction of **localized** scans whose error is at
-  most the threshold (``error <= threshold``).
+* Success rate within a threshold: the fraction of **evaluated** scans that are localized
+  with an error of at most the threshold (``error <= threshold``): a scan not localized is
+  a miss in every success rate. The pose success (:data:`POSE_SUCCESS`) asks for both
+  ``<= 0.25 m`` and ``<= 5°`` (position alone when the heading is not estimated).
+* Mean error vector: the mean of ``est - gt`` in ``x`` and ``y`` (map frame, cm) over the
+  localized scans within 0.25 m: a constant offset between the map and the ground truth
+  (a map rasterised half a cell of 5 cm off shows up as about 2.5 cm).
+* Confidence (localizers that decide, such as the correlative one): **coverage** is the
+  share of evaluated scans flagged ``confident``, **precision** the share of those that are
+  a pose success; ``ambiguous`` scans are counted. The **precision-versus-coverage curve**
+  (:func:`precision_coverage_curve`) is what flagging every localized scan whose best score
+  is at least a threshold would give, as the threshold moves from the highest score down.
 * Latency: per-scan inference time over the scans that have an estimate; scans per second
   is that number of scans over the total inference time.
 """
@@ -25,6 +38,7 @@ Definitions
 from __future__ import annotations
 
 import math
+import re
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -35,21 +49,33 @@ from numpy.typing import ArrayLike, NDArray
 
 from mapkit.errors import MapkitError
 from mapkit.geometry import wrap_angle
+from mapkit.localize.interface import Hypotheses
 
 __all__ = [
     "HEADING_FROM_GT",
     "HEADING_SUCCESS_DEG",
+    "POSE_SUCCESS",
     "POSITION_SUCCESS_M",
+    "CalibrationFigures",
+    "ConfidenceStats",
     "ErrorStats",
+    "ErrorVector",
     "EvaluationSummary",
     "LatencyStats",
+    "LocalizerDecisions",
     "NoLocalizedScansError",
+    "PoseSuccess",
+    "PrecisionCoverage",
     "ScanCounts",
     "ScanResults",
     "SuccessRate",
     "heading_errors_deg",
     "latency_stats",
+    "mean_error_vector",
+    "pose_success_mask",
     "position_errors_m",
+    "precision_coverage_curve",
+    "reason_kind",
     "success_rates",
     "summarize",
 ]
@@ -58,6 +84,8 @@ __all__ = [
 POSITION_SUCCESS_M: tuple[float, ...] = (0.1, 0.25, 0.5, 1.0)
 #: Success threshold for the heading error (degrees).
 HEADING_SUCCESS_DEG: tuple[float, ...] = (5.0,)
+#: A pose success: position within this many metres **and** heading within this many degrees.
+POSE_SUCCESS: tuple[float, float] = (0.25, 5.0)
 #: The heading mode in which the heading was taken from ground truth (not estimated).
 HEADING_FROM_GT = "gt"
 
@@ -162,16 +190,147 @@ class SuccessRate:
         return f"≤ {self.threshold:g}{unit}"
 
 
-def success_rates(errors: ArrayLike, thresholds: Sequence[float], unit: str) -> tuple[SuccessRate, ...]:
-    """One :class:`SuccessRate` per threshold for the finite ``(K,)`` errors (absolute values)."""
+def success_rates(
+    errors: ArrayLike, thresholds: Sequence[float], unit: str, *, total: int | None = None
+) -> tuple[SuccessRate, ...]:
+    """One :class:`SuccessRate` per threshold for the finite ``(K,)`` errors (absolute values).
+
+    ``total`` (default ``K``) is the number of scans the rates are over; scans beyond the
+    ``K`` with an error (not localized) count as misses. It must be at least ``K``.
+    """
     e = np.abs(np.asarray(errors, dtype=np.float64).reshape(-1))
     if not np.isfinite(e).all():
         raise ValueError("errors must be finite (drop the scans without an error first)")
+    n = int(e.size) if total is None else int(total)
+    if n < e.size:
+        raise ValueError(f"total ({n}) must be at least the number of errors ({e.size})")
     t = np.asarray(thresholds, dtype=np.float64)
     counts = (e[None, :] <= t[:, None]).sum(axis=1)
     return tuple(
-        SuccessRate(threshold=float(th), unit=unit, count=int(c), total=int(e.size))
+        SuccessRate(threshold=float(th), unit=unit, count=int(c), total=n)
         for th, c in zip(t, counts, strict=True)
+    )
+
+
+@dataclass(frozen=True)
+class PoseSuccess:
+    """Fraction of ``total`` evaluated scans within ``threshold_m`` **and** ``threshold_deg``."""
+
+    threshold_m: float
+    threshold_deg: float
+    count: int
+    total: int
+
+    @property
+    def rate(self) -> float:
+        return self.count / self.total if self.total else math.nan
+
+    @property
+    def key(self) -> str:
+        """JSON key, e.g. ``within_0.25_m_and_5_deg``."""
+        return f"within_{self.threshold_m:g}_m_and_{self.threshold_deg:g}_deg"
+
+    @property
+    def label(self) -> str:
+        """Human label, e.g. ``≤ 0.25 m and 5°``."""
+        return f"≤ {self.threshold_m:g} m and {self.threshold_deg:g}°"
+
+
+def pose_success_mask(
+    error_m: ArrayLike,
+    heading_error_deg: ArrayLike | None,
+    *,
+    within_m: float = POSE_SUCCESS[0],
+    within_deg: float = POSE_SUCCESS[1],
+) -> NDArray[np.bool_]:
+    """``(N,)`` True where the position error is ``<= within_m`` and (when ``heading_error_deg``
+    is given) the absolute heading error ``<= within_deg``; NaN (not localized) is False."""
+    e = np.asarray(error_m, dtype=np.float64).reshape(-1)
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(e) & (np.abs(e) <= within_m)
+        if heading_error_deg is not None:
+            h = np.asarray(heading_error_deg, dtype=np.float64).reshape(-1)
+            if h.shape != e.shape:
+                raise ValueError(f"heading_error_deg {h.shape} and error_m {e.shape} differ in shape")
+            ok &= np.isfinite(h) & (np.abs(h) <= within_deg)
+    return np.asarray(ok)
+
+
+@dataclass(frozen=True)
+class ErrorVector:
+    """Mean of ``est - gt`` (map frame, cm) over the ``scans`` localized scans within ``within_m``."""
+
+    x_cm: float
+    y_cm: float
+    scans: int
+    within_m: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"x": self.x_cm, "y": self.y_cm, "scans": self.scans, "within_m": self.within_m}
+
+
+def mean_error_vector(
+    gt_poses: ArrayLike, est_poses: ArrayLike, *, within_m: float = POSE_SUCCESS[0]
+) -> ErrorVector:
+    """The mean error vector of ``(N, 2+)`` estimates against ground truth, over the rows whose
+    position error is finite and at most ``within_m`` (NaN components when there is none)."""
+    gt = np.asarray(gt_poses, dtype=np.float64)
+    est = np.asarray(est_poses, dtype=np.float64)
+    err = position_errors_m(gt, est)
+    with np.errstate(invalid="ignore"):
+        sel = np.isfinite(err) & (err <= within_m)
+    if not sel.any():
+        return ErrorVector(math.nan, math.nan, 0, within_m)
+    d = (est[sel, :2] - gt[sel, :2]).mean(axis=0) * 100.0
+    return ErrorVector(float(d[0]), float(d[1]), int(sel.sum()), within_m)
+
+
+@dataclass(frozen=True, eq=False)
+class PrecisionCoverage:
+    """The precision-versus-coverage curve of a score threshold (:func:`precision_coverage_curve`).
+
+    ``threshold``, ``coverage`` and ``precision`` are ``(T,)``: flagging every localized scan
+    whose score is ``>= threshold[t]`` flags ``coverage[t]`` of the evaluated scans, of which
+    ``precision[t]`` are a pose success. Thresholds go down, so coverage goes up.
+    """
+
+    threshold: FloatArray
+    coverage: FloatArray
+    precision: FloatArray
+
+    def best_coverage(self, min_precision: float) -> float:
+        """The largest coverage whose precision is at least ``min_precision`` (0 when none)."""
+        ok = self.precision >= min_precision
+        return float(self.coverage[ok].max()) if ok.any() else 0.0
+
+
+def precision_coverage_curve(scores: ArrayLike, correct: ArrayLike, total: int) -> PrecisionCoverage:
+    """The curve of :class:`PrecisionCoverage` from ``(N,)`` best scores (NaN: not localized) and
+    ``(N,)`` pose successes, over ``total`` evaluated scans (the coverage's denominator).
+
+    One point per distinct finite score, highest first (scans with equal scores are flagged
+    together); empty arrays when no score is finite.
+    """
+    s = np.asarray(scores, dtype=np.float64).reshape(-1)
+    c = np.asarray(correct, dtype=bool).reshape(-1)
+    if s.shape != c.shape:
+        raise ValueError(f"scores {s.shape} and correct {c.shape} differ in shape")
+    if total < 1:
+        raise ValueError(f"total must be >= 1, got {total}")
+    ok = np.isfinite(s)
+    s, c = s[ok], c[ok]
+    if s.size == 0:
+        empty = np.zeros(0)
+        return PrecisionCoverage(empty, empty.copy(), empty.copy())
+    order = np.argsort(-s, kind="stable")
+    s, c = s[order], c[order]
+    flagged = np.arange(1, s.size + 1, dtype=np.float64)
+    good = np.cumsum(c, dtype=np.float64)
+    last = np.r_[s[1:] != s[:-1], True]  # the last of each run of equal scores
+    return PrecisionCoverage(
+        threshold=_frozen(s[last]),
+        coverage=_frozen(flagged[last] / total),
+        precision=_frozen(good[last] / flagged[last]),
     )
 
 
@@ -262,6 +421,132 @@ def _frozen(a: NDArray[Any]) -> NDArray[Any]:
     return a
 
 
+@dataclass(frozen=True)
+class CalibrationFigures:
+    """What the localizer's ``confident`` rule achieved on the synthetic scans it was calibrated
+    on (:class:`mapkit.localize.calibrate.Calibration`), and the rule's thresholds."""
+
+    n_scans: int
+    correct: float
+    coverage: float
+    precision: float
+    reached: bool
+    target_precision: float
+    confident_score: float
+    confident_gap: float
+    source: str  # "calibrated now" or the calibration file it was loaded from
+
+    @classmethod
+    def from_calibration(cls, cal: Any, source: str) -> CalibrationFigures:
+        """From a :class:`~mapkit.localize.calibrate.Calibration`."""
+        return cls(
+            n_scans=int(cal.n_scans),
+            correct=float(cal.correct),
+            coverage=float(cal.coverage),
+            precision=float(cal.precision),
+            reached=bool(cal.reached),
+            target_precision=float(cal.target_precision),
+            confident_score=float(cal.rule.confident_score),
+            confident_gap=float(cal.rule.confident_gap),
+            source=source,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+@dataclass(frozen=True, eq=False)
+class LocalizerDecisions:
+    """What a deciding localizer (the correlative one) says about each of ``N`` scans, beyond the
+    best pose (:class:`~mapkit.localize.interface.Hypotheses`); NaN / False / ``""`` for scans
+    it did not run on (no ground truth).
+
+    Attributes:
+        score: ``(N,)`` score of the best pose in ``[0, 1]`` (NaN: no pose).
+        runner_up_poses: ``(N, 3)`` ``[x_m, y_m, yaw_rad]`` of the runner-up (another place;
+            NaN when there is none).
+        runner_up_score: ``(N,)`` its score.
+        covariance: ``(N, 3, 3)`` covariance of the best pose (m², rad²; NaN: no pose).
+        confident: ``(N,)`` the localizer's calibrated rule trusts the best pose.
+        ambiguous: ``(N,)`` the runner-up explains the scan nearly as well.
+        reasons: ``N`` strings: why the localizer gave no pose (``""`` where it gave one or
+            did not run).
+        calibration: the calibration's own figures, when the rule was calibrated.
+    """
+
+    score: FloatArray
+    runner_up_poses: FloatArray
+    runner_up_score: FloatArray
+    covariance: FloatArray
+    confident: NDArray[np.bool_]
+    ambiguous: NDArray[np.bool_]
+    reasons: tuple[str, ...]
+    calibration: CalibrationFigures | None = None
+
+    def __post_init__(self) -> None:
+        score = np.asarray(self.score, dtype=np.float64).reshape(-1)
+        n = score.shape[0]
+        shapes = {
+            "runner_up_poses": (n, 3),
+            "runner_up_score": (n,),
+            "covariance": (n, 3, 3),
+            "confident": (n,),
+            "ambiguous": (n,),
+        }
+        for name, shape in shapes.items():
+            if np.shape(getattr(self, name)) != shape:
+                raise ValueError(f"{name} must be {shape}, got {np.shape(getattr(self, name))}")
+        reasons = tuple(str(r) for r in self.reasons)
+        if len(reasons) != n:
+            raise ValueError(f"reasons has {len(reasons)} entries for {n} scans")
+        object.__setattr__(self, "score", _frozen(score))
+        for name in ("runner_up_poses", "runner_up_score", "covariance"):
+            object.__setattr__(self, name, _frozen(np.asarray(getattr(self, name), dtype=np.float64)))
+        for name in ("confident", "ambiguous"):
+            object.__setattr__(self, name, _frozen(np.asarray(getattr(self, name), dtype=bool)))
+        object.__setattr__(self, "reasons", reasons)
+
+    @property
+    def n_scans(self) -> int:
+        return int(self.score.shape[0])
+
+    @classmethod
+    def from_hypotheses(
+        cls,
+        hyp: Hypotheses,
+        rows: ArrayLike,
+        n_scans: int,
+        *,
+        calibration: CalibrationFigures | None = None,
+    ) -> LocalizerDecisions:
+        """Scatter :class:`~mapkit.localize.interface.Hypotheses` of the scans ``rows`` (``(M,)``
+        indices, one per hypothesis row) into ``n_scans`` rows."""
+        idx = np.asarray(rows, dtype=np.intp).reshape(-1)
+        if idx.shape[0] != hyp.n:
+            raise ValueError(f"{idx.shape[0]} rows for {hyp.n} scans of hypotheses")
+        n = int(n_scans)
+        score = np.full(n, np.nan)
+        runner = np.full((n, 3), np.nan)
+        runner_score = np.full(n, np.nan)
+        cov = np.full((n, 3, 3), np.nan)
+        conf = np.zeros(n, dtype=bool)
+        amb = np.zeros(n, dtype=bool)
+        reasons = [""] * n
+        score[idx] = hyp.scores[:, 0]
+        if hyp.poses.shape[1] > 1:
+            runner[idx] = hyp.poses[:, 1]
+            runner_score[idx] = hyp.scores[:, 1]
+        if hyp.covariance is not None:
+            cov[idx] = hyp.covariance
+        if hyp.confident is not None:
+            conf[idx] = hyp.confident
+        if hyp.ambiguous is not None:
+            amb[idx] = hyp.ambiguous
+        for k, i in enumerate(idx.tolist()):
+            reasons[i] = hyp.reason(k)
+        return cls(score, runner, runner_score, cov, conf, amb, tuple(reasons), calibration)
+
+
 @dataclass(frozen=True, eq=False)
 class ScanResults:
     """What localizing a recording produced, one entry per scan read (``N`` scans).
@@ -272,8 +557,9 @@ class ScanResults:
             in the map frame; NaN rows where there is no ground truth.
         est_poses: ``(N, 3)`` float64 estimated ``[x_m, y_m, yaw_rad]`` in the map frame;
             NaN rows where the scan was not localized, yaw NaN where heading is not estimated.
-        skip_reasons: ``N`` strings; ``""`` for a localized scan (ground truth and estimate
-            present), else why it was skipped (e.g. ``"no ground truth within 0.05 s"``).
+        skip_reasons: ``N`` strings; ``""`` for an evaluated scan (it has ground truth and
+            went to the localizer), else why it was skipped (e.g. ``"no ground truth within
+            0.05 s"``).
         heading_mode: ``"gt"`` when each scan's heading was taken from ground truth (then
             no heading error is measured), else the name of the mode in which the model
             estimated heading (e.g. ``"model"``).
@@ -282,9 +568,14 @@ class ScanResults:
             batch size.
         total_inference_s: optional total inference time in seconds over the scans that have
             an estimate; gives the throughput when set.
+        decisions: optional :class:`LocalizerDecisions` of a localizer that decides (scores,
+            runner-up, covariance, ``confident``, ``ambiguous``, and why a scan got no pose);
+            ``None`` for one that gives every scan a pose (the network).
 
-    A localized scan must have finite ground truth and estimated ``x, y`` (and yaw, when
-    heading is estimated); :class:`ValueError` otherwise. The arrays are copied read-only.
+    An evaluated scan that the localizer gave no pose (a reason in ``decisions``) is **not
+    localized**: it has no error and counts as a miss in the success rates. A localized scan
+    must have finite ground truth and estimated ``x, y`` (and yaw, when heading is
+    estimated); :class:`ValueError` otherwise. The arrays are copied read-only.
     """
 
     stamps_ns: NDArray[np.int64]
@@ -294,7 +585,9 @@ class ScanResults:
     heading_mode: str = HEADING_FROM_GT
     latency_s: FloatArray | None = None
     total_inference_s: float | None = None
+    decisions: LocalizerDecisions | None = None
     _localized: NDArray[np.bool_] = field(init=False, repr=False)
+    _evaluated: NDArray[np.bool_] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         stamps = np.asarray(self.stamps_ns)
@@ -318,15 +611,20 @@ class ScanResults:
             latency = np.asarray(self.latency_s, dtype=np.float64)
             if latency.shape != (n,):
                 raise ValueError(f"latency_s must be (N,) = ({n},), got {latency.shape}")
-        localized = np.array([r == "" for r in reasons], dtype=bool).reshape(n)
-        bad_gt = localized & ~np.isfinite(gt[:, :2]).all(axis=1)
+        evaluated = np.array([r == "" for r in reasons], dtype=bool).reshape(n)
+        localized = evaluated.copy()
+        if self.decisions is not None:
+            if self.decisions.n_scans != n:
+                raise ValueError(f"decisions are for {self.decisions.n_scans} scans, not {n}")
+            localized &= np.array([r == "" for r in self.decisions.reasons], dtype=bool).reshape(n)
+        bad_gt = evaluated & ~np.isfinite(gt[:, :2]).all(axis=1)
         bad_est = localized & ~np.isfinite(est[:, :2]).all(axis=1)
         for what, bad in (("ground truth x, y", bad_gt), ("an estimated x, y", bad_est)):
             if bad.any():
                 i = int(np.flatnonzero(bad)[0])
                 raise ValueError(
                     f"{int(bad.sum())} scans have no skip reason but lack {what} (first: index {i}); "
-                    "give them a skip reason"
+                    "give them a skip reason (or the localizer's reason for no pose)"
                 )
         if self.heading_mode != HEADING_FROM_GT:
             bad = localized & ~(np.isfinite(gt[:, 2]) & np.isfinite(est[:, 2]))
@@ -342,6 +640,7 @@ class ScanResults:
         object.__setattr__(self, "skip_reasons", reasons)
         object.__setattr__(self, "latency_s", None if latency is None else _frozen(latency))
         object.__setattr__(self, "_localized", _frozen(localized))
+        object.__setattr__(self, "_evaluated", _frozen(evaluated))
 
     # ---------------------------------------------------------------- derived per scan
     @property
@@ -350,8 +649,32 @@ class ScanResults:
 
     @property
     def localized(self) -> NDArray[np.bool_]:
-        """``(N,)`` True where the scan was localized (empty skip reason)."""
+        """``(N,)`` True where the scan was localized (evaluated, and given a pose)."""
         return self._localized
+
+    @property
+    def evaluated(self) -> NDArray[np.bool_]:
+        """``(N,)`` True where the scan was evaluated (empty skip reason: it has ground truth)."""
+        return self._evaluated
+
+    @property
+    def not_localized(self) -> NDArray[np.bool_]:
+        """``(N,)`` True where the scan was evaluated but the localizer gave it no pose."""
+        return np.asarray(self._evaluated & ~self._localized)
+
+    @property
+    def not_localized_reasons(self) -> tuple[str, ...]:
+        """``N`` strings: why an evaluated scan got no pose (``""`` elsewhere)."""
+        if self.decisions is None:
+            return ("",) * self.n_scans
+        return tuple(r if e else "" for r, e in zip(self.decisions.reasons, self._evaluated, strict=True))
+
+    @property
+    def pose_success(self) -> NDArray[np.bool_]:
+        """``(N,)`` localized within 0.25 m and 5° (:data:`POSE_SUCCESS`; position alone when the
+        heading is not estimated)."""
+        heading = self.heading_error_deg if self.heading_estimated else None
+        return pose_success_mask(self.error_m, heading)
 
     @property
     def heading_estimated(self) -> bool:
@@ -385,19 +708,70 @@ class ScanResults:
 
 @dataclass(frozen=True)
 class ScanCounts:
-    """How many scans were read, localized and skipped, and why they were skipped."""
+    """How many scans were read, evaluated, localized, not localized and skipped, and why."""
 
     read: int
     localized: int
     skipped: int
     skipped_reasons: tuple[tuple[str, int], ...]  # (reason, count), most frequent first
+    not_localized: int = 0
+    not_localized_reasons: tuple[tuple[str, int], ...] = ()  # (reason, count), most frequent first
+
+    @property
+    def evaluated(self) -> int:
+        """Scans with ground truth, given to the localizer: localized + not localized."""
+        return self.localized + self.not_localized
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "read": self.read,
+            "evaluated": self.evaluated,
             "localized": self.localized,
+            "not_localized": self.not_localized,
+            "not_localized_reasons": dict(self.not_localized_reasons),
             "skipped": self.skipped,
             "skipped_reasons": dict(self.skipped_reasons),
+        }
+
+
+@dataclass(frozen=True)
+class ConfidenceStats:
+    """How far a deciding localizer's flags can be trusted on this recording.
+
+    ``coverage``: share of the ``evaluated`` scans flagged confident; ``precision``: share of
+    the flagged that are a pose success (NaN when none is flagged); ``ambiguous``: scans
+    flagged ambiguous. ``curve``: precision against coverage as a score threshold moves
+    (:func:`precision_coverage_curve`); ``calibration``: the rule's figures on its synthetic
+    scans.
+    """
+
+    evaluated: int
+    confident: int
+    confident_correct: int
+    ambiguous: int
+    curve: PrecisionCoverage
+    calibration: CalibrationFigures | None
+    success_m: float = POSE_SUCCESS[0]
+    success_deg: float | None = POSE_SUCCESS[1]  # None: position only (heading not estimated)
+
+    @property
+    def coverage(self) -> float:
+        return self.confident / self.evaluated if self.evaluated else math.nan
+
+    @property
+    def precision(self) -> float:
+        return self.confident_correct / self.confident if self.confident else math.nan
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "confident": self.confident,
+            "coverage": self.coverage,
+            "precision": self.precision,
+            "ambiguous": self.ambiguous,
+            "success_within_m": self.success_m,
+            "success_within_deg": self.success_deg,
+            "score_threshold_coverage_at_precision_0.995": self.curve.best_coverage(0.995),
+            "calibration": None if self.calibration is None else self.calibration.to_dict(),
         }
 
 
@@ -412,6 +786,9 @@ class EvaluationSummary:
     heading_error_deg: ErrorStats | None  # None when heading is not estimated
     heading_success: tuple[SuccessRate, ...]  # empty when heading is not estimated
     latency: LatencyStats | None
+    pose_success: PoseSuccess | None = None  # None when heading is not estimated
+    mean_error_vector: ErrorVector | None = None
+    confidence: ConfidenceStats | None = None  # None for a localizer that does not decide
 
     @property
     def heading_estimated(self) -> bool:
@@ -423,6 +800,9 @@ class EvaluationSummary:
             success.update({s.key: s.rate for s in self.heading_success})
         else:
             success.update({f"within_{t:g}_deg": None for t in HEADING_SUCCESS_DEG})
+        joint = PoseSuccess(*POSE_SUCCESS, 0, 0).key
+        success[joint] = None if self.pose_success is None else self.pose_success.rate
+        vec = self.mean_error_vector
         return {
             "scans": self.counts.to_dict(),
             "heading_mode": self.heading_mode,
@@ -430,6 +810,8 @@ class EvaluationSummary:
             "position_error_m": self.position_error_m.to_dict(),
             "heading_error_deg": None if self.heading_error_deg is None else self.heading_error_deg.to_dict(),
             "success_rate": success,
+            "mean_error_vector_cm": None if vec is None else vec.to_dict(),
+            "confidence": None if self.confidence is None else self.confidence.to_dict(),
             "latency": None if self.latency is None else self.latency.to_dict(),
         }
 
@@ -439,38 +821,81 @@ def _reason_counts(reasons: Sequence[str]) -> tuple[tuple[str, int], ...]:
     return tuple(sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
 
 
+def reason_kind(reason: str) -> str:
+    """The kind of a not-localized reason, its figures left out, for counting:
+    ``"too few returns (12 < 20)"`` -> ``"too few returns"``,
+    ``"nothing matches: the best pose explains 20% of the beams"`` -> ``"nothing matches"``."""
+    return re.split(r" \(|:", reason, maxsplit=1)[0].strip()
+
+
 def summarize(results: ScanResults) -> EvaluationSummary:
     """The summary numbers of ``results``.
 
     Raises :class:`NoLocalizedScansError` (one clear sentence, with the skip reasons) when no
-    scan was read or every scan was skipped.
+    scan was read or no scan was localized.
     """
     reasons = _reason_counts(results.skip_reasons)
+    missed = _reason_counts([reason_kind(r) for r in results.not_localized_reasons])
     n = results.n_scans
     n_loc = int(results.localized.sum())
+    n_eval = int(results.evaluated.sum())
     if n == 0:
         raise NoLocalizedScansError("no scans to evaluate: the recording gave no scans")
-    if n_loc == 0:
+    if n_eval == 0:
         why = "; ".join(f"{r}: {c}" for r, c in reasons)
         raise NoLocalizedScansError(f"no scan could be evaluated: all {n} scans read were skipped ({why})")
+    if n_loc == 0:
+        why = "; ".join(f"{r}: {c}" for r, c in missed)
+        raise NoLocalizedScansError(
+            f"no scan was localized: all {n_eval} scans with ground truth failed ({why})"
+        )
     err_m = results.error_m[results.localized]
     heading_stats: ErrorStats | None = None
     heading_success: tuple[SuccessRate, ...] = ()
+    pose: PoseSuccess | None = None
+    correct = results.pose_success
     if results.heading_estimated:
         err_deg = results.heading_error_deg[results.localized]
         heading_stats = ErrorStats.from_errors(err_deg)
-        heading_success = success_rates(err_deg, HEADING_SUCCESS_DEG, "deg")
+        heading_success = success_rates(err_deg, HEADING_SUCCESS_DEG, "deg", total=n_eval)
+        pose = PoseSuccess(*POSE_SUCCESS, count=int(correct.sum()), total=n_eval)
     latency = latency_stats(
         results.latency_s,
         total_s=results.total_inference_s,
         scans=int(results.has_estimate.sum()) if results.total_inference_s is not None else None,
     )
+    confidence: ConfidenceStats | None = None
+    dec = results.decisions
+    if dec is not None:
+        ev = results.evaluated
+        flagged = dec.confident & results.localized
+        score = np.where(results.localized, dec.score, np.nan)
+        confidence = ConfidenceStats(
+            evaluated=n_eval,
+            confident=int(flagged.sum()),
+            confident_correct=int((flagged & correct).sum()),
+            ambiguous=int((dec.ambiguous & ev).sum()),
+            curve=precision_coverage_curve(score, correct, n_eval),
+            calibration=dec.calibration,
+            success_deg=POSE_SUCCESS[1] if results.heading_estimated else None,
+        )
+    loc = results.localized
     return EvaluationSummary(
-        counts=ScanCounts(read=n, localized=n_loc, skipped=n - n_loc, skipped_reasons=reasons),
+        counts=ScanCounts(
+            read=n,
+            localized=n_loc,
+            skipped=n - n_eval,
+            skipped_reasons=reasons,
+            not_localized=n_eval - n_loc,
+            not_localized_reasons=missed,
+        ),
         heading_mode=results.heading_mode,
         position_error_m=ErrorStats.from_errors(err_m),
-        position_success=success_rates(err_m, POSITION_SUCCESS_M, "m"),
+        position_success=success_rates(err_m, POSITION_SUCCESS_M, "m", total=n_eval),
         heading_error_deg=heading_stats,
         heading_success=heading_success,
         latency=latency,
+        pose_success=pose,
+        mean_error_vector=mean_error_vector(results.gt_poses[loc], results.est_poses[loc]),
+        confidence=confidence,
     )

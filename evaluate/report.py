@@ -15,6 +15,10 @@ complete)::
       error_cdf.png         cumulative distribution of the errors, success thresholds marked
       error_over_time.png   error per scan over the recording
       error_heatmap.png     mean error per cell over the map
+      precision_coverage.png  (a localizer that decides) precision against coverage as a
+                            score threshold moves, the calibrated rule marked
+      worst_hypotheses.png  (a localizer that decides) the worst scans, each cropped around
+                            its ground truth: best and runner-up, the scan at the best pose
       index.html            one self-contained page with the table and the pictures
 
 ``evo_ape tum trajectory_gt.tum trajectory_est.tum`` reads the TUM files. Their timestamps
@@ -48,16 +52,20 @@ from mapkit.evaluate.figures import (
     error_heatmap_png,
     error_over_time_png,
     map_trajectory_png,
+    precision_coverage_png,
     worst_estimates_png,
+    worst_hypotheses_png,
 )
 from mapkit.evaluate.metrics import (
     EvaluationSummary,
+    PoseSuccess,
     ScanResults,
     SuccessRate,
     summarize,
 )
 from mapkit.fileio import atomic_directory, sha256_file
 from mapkit.occupancy.occmap import OccupancyMap
+from mapkit.scans.scanner import ScannerModel
 
 __all__ = [
     "CSV_COLUMNS",
@@ -91,8 +99,24 @@ CSV_COLUMNS: tuple[str, ...] = (
     "est_yaw_rad",
     "error_m",
     "heading_error_deg",
+    "score",
+    "confident",
+    "ambiguous",
+    "runner_up_x_m",
+    "runner_up_y_m",
+    "runner_up_yaw_rad",
+    "runner_up_score",
+    "cov_xx",
+    "cov_xy",
+    "cov_xyaw",
+    "cov_yy",
+    "cov_yyaw",
+    "cov_yawyaw",
+    "not_localized_reason",
     "skip_reason",
 )
+#: The covariance entries of errors.csv: (row, column) of the (3, 3) matrix, in CSV_COLUMNS order.
+_COV_ENTRIES = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
 # =========================================================================== inputs and result
@@ -195,15 +219,37 @@ def _fmt_col(values: NDArray[np.float64], spec: str) -> list[str]:
     return [format(v, spec) if math.isfinite(v) else "" for v in values.tolist()]
 
 
+def _bool_col(values: NDArray[np.bool_], present: NDArray[np.bool_]) -> list[str]:
+    return [
+        ("true" if v else "false") if p else ""
+        for v, p in zip(values.tolist(), present.tolist(), strict=True)
+    ]
+
+
 def errors_csv_text(results: ScanResults) -> str:
     """errors.csv: a header (:data:`CSV_COLUMNS`) and one row per scan read, in input order.
 
     Empty fields where a value does not exist (no ground truth, no estimate, heading not
-    estimated); the error columns are empty for skipped scans, which carry their reason.
+    estimated, a localizer that does not decide); the error columns are empty for skipped
+    scans, which carry their reason, and for scans the localizer gave no pose, which carry
+    its reason in ``not_localized_reason``. ``confident`` and ``ambiguous`` are ``true`` or
+    ``false`` for the scans the localizer ran on; the covariance (m², m·rad, rad²) is the
+    best pose's.
     """
     err_m = results.error_m
     err_deg = results.heading_error_deg
     gt, est = results.gt_poses, results.est_poses
+    n = results.n_scans
+    dec = results.decisions
+    if dec is not None:
+        ran = results.evaluated
+        score, runner, runner_score = dec.score, dec.runner_up_poses, dec.runner_up_score
+        cov = dec.covariance
+        flags = [_bool_col(dec.confident, ran), _bool_col(dec.ambiguous, ran)]
+    else:
+        score, runner_score = np.full(n, np.nan), np.full(n, np.nan)
+        runner, cov = np.full((n, 3), np.nan), np.full((n, 3, 3), np.nan)
+        flags = [[""] * n, [""] * n]
     cols = [
         [str(s) for s in results.stamps_ns.tolist()],
         _fmt_col(gt[:, 0], ".6f"),
@@ -214,6 +260,14 @@ def errors_csv_text(results: ScanResults) -> str:
         _fmt_col(est[:, 2], ".6f"),
         _fmt_col(err_m, ".6f"),
         _fmt_col(err_deg, ".4f"),
+        _fmt_col(score, ".4f"),
+        *flags,
+        _fmt_col(runner[:, 0], ".6f"),
+        _fmt_col(runner[:, 1], ".6f"),
+        _fmt_col(runner[:, 2], ".6f"),
+        _fmt_col(runner_score, ".4f"),
+        *(_fmt_col(cov[:, a, b], ".6e") for a, b in _COV_ENTRIES),
+        [_csv_field(r) for r in results.not_localized_reasons],
         [_csv_field(r) for r in results.skip_reasons],
     ]
     rows = [",".join(CSV_COLUMNS)] + [",".join(r) for r in zip(*cols, strict=True)]
@@ -290,22 +344,39 @@ def summary_dict(
 # =========================================================================== terminal summary
 
 
-def _rates(rates: Sequence[SuccessRate]) -> str:
+def _rates(rates: Sequence[SuccessRate | PoseSuccess]) -> str:
     return ", ".join(f"{100 * r.rate:.1f} % within {r.label[2:]}" for r in rates)
 
 
+def _pct(v: float) -> str:
+    return f"{100 * v:.1f} %" if math.isfinite(v) else "n/a"
+
+
+def _counted(pairs: Sequence[tuple[str, int]]) -> str:
+    return "; ".join(f"{r}: {n}" for r, n in pairs)
+
+
 def format_summary(summary: EvaluationSummary, *, report_dir: Path | None = None) -> str:
-    """A few plain lines for the terminal: counts, error statistics, success rates, latency."""
+    """A few plain lines for the terminal: counts, error statistics, success rates, confidence,
+    the mean error vector, latency."""
     c = summary.counts
-    lines = [f"scans: {c.read} read, {c.localized} localized, {c.skipped} skipped"]
+    first = f"scans: {c.read} read, {c.localized} localized"
+    if c.not_localized:
+        first += f", {c.not_localized} not localized ({_counted(c.not_localized_reasons)})"
+    first += f", {c.skipped} skipped"
     if c.skipped_reasons:
-        lines[0] += " (" + "; ".join(f"{r}: {n}" for r, n in c.skipped_reasons) + ")"
+        first += f" ({_counted(c.skipped_reasons)})"
+    lines = [first]
     p = summary.position_error_m
     lines.append(
         f"position error: mean {p.mean:.3f} m, median {p.median:.3f} m, p90 {p.p90:.3f} m, "
         f"p99 {p.p99:.3f} m, max {p.max:.3f} m"
     )
-    lines.append(f"success: {_rates(summary.position_success)}")
+    rates: list[SuccessRate | PoseSuccess] = list(summary.position_success)
+    if summary.pose_success is not None:
+        rates.append(summary.pose_success)
+    miss = " (not localized = miss)" if c.not_localized else ""
+    lines.append(f"success{miss}: {_rates(rates)}")
     h = summary.heading_error_deg
     if h is None:
         mode = summary.heading_mode
@@ -314,6 +385,28 @@ def format_summary(summary: EvaluationSummary, *, report_dir: Path | None = None
         lines.append(
             f"heading error: mean {h.mean:.2f}°, median {h.median:.2f}°, p90 {h.p90:.2f}°, "
             f"p99 {h.p99:.2f}°; {_rates(summary.heading_success)}"
+        )
+    conf = summary.confidence
+    if conf is not None:
+        what = f"within {conf.success_m:g} m" + (
+            f" and {conf.success_deg:g}°" if conf.success_deg is not None else ""
+        )
+        text = (
+            f"confidence: {_pct(conf.coverage)} of the scans confident, {_pct(conf.precision)} of them "
+            f"{what}; {conf.ambiguous} ambiguous"
+        )
+        cal = conf.calibration
+        if cal is not None:
+            text += (
+                f"; calibration: {_pct(cal.coverage)} at {_pct(cal.precision)} on {cal.n_scans} "
+                "synthetic scans"
+            )
+        lines.append(text)
+    vec = summary.mean_error_vector
+    if vec is not None and vec.scans:
+        lines.append(
+            f"mean error vector: x {vec.x_cm:+.1f} cm, y {vec.y_cm:+.1f} cm "
+            f"({vec.scans} scans within {vec.within_m:g} m)"
         )
     lat = summary.latency
     if lat is not None:
@@ -363,6 +456,23 @@ PICTURES: tuple[tuple[str, str, str], ...] = (
         "Mean position error of the scans whose ground truth lies in each cell, over the faded map, in the "
         "same colour bands as the first picture. A cell with few scans can be dominated by one bad one.",
     ),
+    (
+        "precision_coverage.png",
+        "Precision against coverage",
+        "Flagging every localized scan whose best score is at least a threshold, as the threshold moves "
+        "down from the highest score: the share of all evaluated scans flagged (coverage) and the share of "
+        "the flagged that are within 0.25 m and 5° (precision). The star is the localizer's calibrated "
+        "confident rule (score and lead over the runner-up) on this recording, the diamond what it "
+        "achieved on the synthetic scans it was calibrated on.",
+    ),
+    (
+        "worst_hypotheses.png",
+        "Worst scans and their hypotheses",
+        "The localized scans with the largest position error, each cropped around its ground truth "
+        "(green arrow): the best pose (red arrow) with the scan's endpoints drawn from it (red dots) and "
+        "the runner-up, the second distinct place (blue arrow), over the map; the title gives the errors "
+        "and the scores.",
+    ),
 )
 
 _CSS = """
@@ -401,8 +511,11 @@ def index_html(
     rows = [
         _row("scans read", str(c.read)),
         _row("localized", f"{c.localized} ({100 * c.localized / c.read:.1f} %)"),
-        _row("skipped", str(c.skipped)),
     ]
+    if c.not_localized or summary.confidence is not None:
+        rows.append(_row("not localized", str(c.not_localized)))
+        rows += [_row(f"· {r}", str(n)) for r, n in c.not_localized_reasons]
+    rows.append(_row("skipped", str(c.skipped)))
     rows += [_row(f"· {r}", str(n)) for r, n in c.skipped_reasons]
     stats = "".join(
         _row(label, f"{getattr(p, key):.3f} m")
@@ -415,10 +528,49 @@ def index_html(
             ("max", "max"),
         )
     )
+    vec = summary.mean_error_vector
+    if vec is not None and vec.scans:
+        stats += _row(
+            f"mean error vector ({vec.scans} scans within {vec.within_m:g} m)",
+            f"x {vec.x_cm:+.1f} cm, y {vec.y_cm:+.1f} cm",
+        )
+    pose = () if summary.pose_success is None else (summary.pose_success,)
     succ = "".join(
         _row(f"within {r.label[2:]}", f"{100 * r.rate:.1f} %", f"{r.count} / {r.total}")
-        for r in (*summary.position_success, *summary.heading_success)
+        for r in (*summary.position_success, *summary.heading_success, *pose)
     )
+    if c.not_localized:
+        succ += _row("not localized", "counted as misses", num=False)
+    conf = summary.confidence
+    confidence = ""
+    if conf is not None:
+        what = f"within {conf.success_m:g} m" + (
+            f" and {conf.success_deg:g}°" if conf.success_deg is not None else ""
+        )
+        conf_rows = [
+            _row("confident (coverage)", _pct(conf.coverage), f"{conf.confident} / {conf.evaluated}"),
+            _row(
+                f"confident precision ({what})",
+                _pct(conf.precision),
+                f"{conf.confident_correct} / {conf.confident}",
+            ),
+            _row("ambiguous", str(conf.ambiguous), ""),
+            _row(
+                "best coverage at 99.5 % precision (score threshold)",
+                _pct(conf.curve.best_coverage(0.995)),
+                "",
+            ),
+        ]
+        cal = conf.calibration
+        if cal is not None:
+            conf_rows += [
+                _row(f"calibration ({cal.source})", f"{cal.n_scans} synthetic scans", "", num=False),
+                _row("· coverage", _pct(cal.coverage), ""),
+                _row("· precision", _pct(cal.precision), f"target {_pct(cal.target_precision)}"),
+                _row("· rule", f"score ≥ {cal.confident_score:.3f}", f"lead ≥ {cal.confident_gap:.3f}"),
+            ]
+        confidence = f'<table><tr><th colspan="3">Confidence</th></tr>{"".join(conf_rows)}</table>'
+
     h = summary.heading_error_deg
     if h is None:
         mode = summary.heading_mode
@@ -468,13 +620,20 @@ def index_html(
         f'<li><a href="{f}">{f}</a> {html.escape(d)}</li>'
         for f, d in (
             (SUMMARY_JSON, "all numbers, inputs with checksums, options"),
-            (ERRORS_CSV, "one row per scan: stamp, ground truth, estimate, errors, skip reason"),
+            (
+                ERRORS_CSV,
+                "one row per scan: stamp, ground truth, estimate, errors, score, confident, ambiguous, "
+                "runner-up, covariance, why not localized or skipped",
+            ),
             (TRAJ_EST, "estimated trajectory (TUM)"),
             (TRAJ_GT, "ground-truth trajectory (TUM)"),
         )
     )
     inputs_html = "".join(in_rows) or _row("inputs", "not recorded", num=False)
     options_html = "".join(opt_rows) or _row("options", "none recorded", num=False)
+    resolved = (options or {}).get("method_resolved")
+    method = f" · method {html.escape(str(resolved))}" if resolved else ""
+    heading_mode = html.escape(summary.heading_mode)
     evo = f"evo_ape tum {TRAJ_GT} {TRAJ_EST} --plot --plot_mode xy"
     evo_note = (
         " (the heading came from ground truth, so the estimated trajectory carries the ground-truth yaw)"
@@ -487,13 +646,14 @@ def index_html(
 <title>{html.escape(title)}</title><style>{_CSS}</style></head>
 <body>
 <h1>{html.escape(title)}</h1>
-<p class="sub">mapkit {html.escape(__version__)} · heading mode {html.escape(summary.heading_mode)}</p>
+<p class="sub">mapkit {html.escape(__version__)}{method} · heading mode {heading_mode}</p>
 <h2>Summary</h2>
 <div class="grid">
 <table><tr><th colspan="2">Scans</th></tr>{"".join(rows)}</table>
 <table><tr><th colspan="2">Position error</th></tr>{stats}</table>
 <table><tr><th colspan="3">Success rate</th></tr>{succ}</table>
 <table><tr><th colspan="2">Heading and inference</th></tr>{heading}{latency}</table>
+{confidence}
 </div>
 {"".join(figs)}
 <h2>Inputs and files</h2>
@@ -530,6 +690,8 @@ def write_report(
     force: bool = False,
     title: str | None = None,
     progress: Callable[[str], None] | None = None,
+    ranges_m: ArrayLike | None = None,
+    scanner: ScannerModel | None = None,
 ) -> Report:
     """Write the evaluation report directory ``out_dir`` atomically and return what it holds.
 
@@ -549,6 +711,11 @@ def write_report(
         force: replace an existing ``out_dir``.
         title: page title (default: "Evaluation report: <bag name>").
         progress: called with the name of each file before it is written (for a progress line).
+        ranges_m, scanner: the ``(N, B)`` scans (metres) and their scanner, to draw the worst
+            scans' endpoints in ``worst_hypotheses.png`` (drawn without them when absent).
+
+    ``precision_coverage.png`` and ``worst_hypotheses.png`` are drawn when ``results`` carry a
+    localizer's decisions (``results.decisions``).
 
     Raises:
         NoLocalizedScansError: nothing was localized; nothing is written.
@@ -568,6 +735,16 @@ def write_report(
         ("error_over_time.png", lambda: error_over_time_png(results, summary, name=name)),
         ("error_heatmap.png", lambda: error_heatmap_png(results, occ_map, summary, name=name)),
     ]
+    if results.decisions is not None:
+        pictures += [
+            ("precision_coverage.png", lambda: precision_coverage_png(results, summary, name=name)),
+            (
+                "worst_hypotheses.png",
+                lambda: worst_hypotheses_png(
+                    results, occ_map, summary, ranges_m=ranges_m, scanner=scanner, name=name
+                ),
+            ),
+        ]
     files = [SUMMARY_JSON, ERRORS_CSV, TRAJ_EST, TRAJ_GT, *(f for f, _ in pictures), INDEX_HTML]
 
     # JSON first: an option that cannot be written fails before anything is drawn

@@ -1,7 +1,8 @@
-"""Evaluate a trained localizer on a recording: read, associate, localize, report.
+"""Evaluate a localizer on a recording: read, associate, localize, report.
 
 :func:`evaluate_recording` is what ``evaluate BAG --model model.pt --map clean.yaml -o report/``
-runs:
+(method ``net``: the trained pose network) and ``evaluate BAG --map clean.yaml -o report/``
+(method ``correlative``: nothing trained, the map alone) run:
 
 1. **Scans** from the bag (:func:`mapkit.recordings.laserscans.read_scans`), in the scanner's beam order.
    When their beams differ from the model's, each model beam takes the nearest recorded beam
@@ -16,12 +17,27 @@ runs:
    ``mapkit clean`` stored), then from the laser to the robot base with
    the recording's mount (``T_map_base = T_map_laser * T_base_laser^-1``): the frame the model
    was trained in (``poses.npy`` is ``T_map_base``).
-3. **Localizing** the scans that have ground truth, batched, through the
-   :class:`~mapkit.localize.interface.Localizer` interface (the network's preprocessing is the training
-   code's own). Heading ``gt``: each scan is placed on the ring with the ground-truth yaw (the
-   paper's assumption of a heading from another sensor). Latency: every localized scan also
-   goes through alone (one scan per call, one thread), for the median and p99; throughput
-   comes from the batched pass.
+3. **Localizing** the scans that have ground truth through the
+   :class:`~mapkit.localize.interface.Localizer` interface.
+
+   * ``net``: batched (the network's preprocessing is the training code's own). Heading
+     ``gt``: each scan is placed on the ring with the ground-truth yaw (the paper's
+     assumption of a heading from another sensor).
+   * ``correlative``: :func:`mapkit.localize.setup.prepare_localizer` builds the localizer
+     for the map and the recording's scanner (no resampling: it takes the recorded beams)
+     and calibrates its ``confident`` rule on synthetic scans of the map (or loads a saved
+     calibration); refinement surface ``auto``: ``boundary`` for a recording of ``mapkit
+     simulate`` (its metadata says which map it drove in), else ``centre``. The scans go
+     through :meth:`~mapkit.localize.pipeline.MapLocalizer.localize_parallel` on up to
+     ``threads`` spawned workers (one per 100 scans), heading unknown (``--heading gt``
+     gives the search the ground-truth yaw instead). A scan it gives no pose is kept, with
+     its reason, as a miss in every success rate.
+
+   Latency: scans also go through alone (one scan per call, one thread, in this process),
+   for the median and p99: the first :data:`LATENCY_SCANS` for the network, and
+   :data:`CORRELATIVE_LATENCY_SCANS` spread evenly over the recording for the correlative
+   method (a few seconds on the Intel lab, so an evaluation of it stays near a minute);
+   throughput comes from the batched (parallel) pass, workers' start-up included.
 4. **Report** (:func:`mapkit.evaluate.report.write_report`): summary.json, errors.csv, TUM
    trajectories, pictures, index.html, written atomically.
 
@@ -37,7 +53,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -48,10 +64,31 @@ from mapkit.localize.interface import Localizer
 from mapkit.occupancy.occmap import OccupancyMap, load_map
 from mapkit.scans.scanner import ScannerModel
 
-__all__ = ["EvaluateOptions", "EvaluationError", "evaluate_recording", "resample_to_model", "resolve_device"]
+if TYPE_CHECKING:
+    from mapkit.evaluate.metrics import LocalizerDecisions
 
-#: Scans timed one by one for the latency figures (all of them up to this many).
+__all__ = [
+    "CORRELATIVE_LATENCY_SCANS",
+    "LATENCY_SCANS",
+    "METHODS",
+    "EvaluateOptions",
+    "EvaluationError",
+    "evaluate_recording",
+    "resample_to_model",
+    "resolve_device",
+    "resolve_method",
+]
+
+#: Scans timed one by one for the latency figures of the network (the first this many).
 LATENCY_SCANS = 500
+#: The same for the correlative method (20-40 ms a scan on the Intel lab): this many, spread
+#: evenly over the recording.
+CORRELATIVE_LATENCY_SCANS = 150
+#: Scans per worker process of the correlative method (fewer scans: fewer workers, since
+#: starting one costs about a second).
+SCANS_PER_WORKER = 100
+#: The methods: the trained pose network, and global correlative matching in the map.
+METHODS = ("net", "correlative")
 
 
 class EvaluationError(MapkitError):
@@ -65,12 +102,18 @@ class EvaluateOptions:
     gt_frame: str = "map"
     base_frame: str = "base_link"
     max_dt_s: float = 0.05
-    heading: str = "auto"  # "gt" (yaw from ground truth) or "model"; auto: what the model needs
+    method: str = "auto"  # "net", "correlative"; auto: net when a model is given, else correlative
+    heading: str = "auto"  # "gt" (yaw from ground truth) or "model" (estimated); auto: what the method needs
     gt_in: str = "auto"  # the ground truth's map frame: "map", "source", auto: what the recording says
     device: str = "auto"  # "cpu", "cuda"; auto: cuda when available, else cpu
     batch_size: int = 256
     threads: int | None = None
     check_map: bool = True  # refuse a model trained on another map
+    # the correlative method
+    surface: str = "auto"  # refinement surface: "centre", "boundary"; auto: boundary for mapkit simulate
+    calibration: Path | None = None  # a saved calibration (default: calibrate now)
+    calibration_scans: int = 400  # synthetic scans to calibrate the confident rule on
+    seed: int = 0  # of the calibration scans
 
     def as_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -122,6 +165,26 @@ def resample_to_model(
     return np.ascontiguousarray(ranges_m[:, nearest]), float(miss.max())
 
 
+def resolve_method(method: str, model: object) -> str:
+    """``auto``, ``net`` or ``correlative`` -> ``net`` or ``correlative`` (``auto``: ``net`` when
+    a model is given, else ``correlative``). Raises :class:`UsageError` for a method that does
+    not fit the model argument."""
+    if method == "auto":
+        return "net" if model is not None else "correlative"
+    if method not in METHODS:
+        raise UsageError(f"--method must be net or correlative, got {method!r}")
+    if method == "net" and model is None:
+        raise UsageError("--method net needs a model: evaluate BAG --method net --model model.pt")
+    if method == "correlative" and model is not None:
+        raise UsageError("--model is for --method net; the correlative method needs only --map")
+    return method
+
+
+def _workers_for(n_scans: int, threads: int) -> int:
+    """Worker processes for ``n_scans`` scans: at most ``threads``, one per :data:`SCANS_PER_WORKER`."""
+    return max(1, min(threads, -(-n_scans // SCANS_PER_WORKER)))
+
+
 def _same_beams(a: ScannerModel, b: ScannerModel) -> bool:
     if a.beam_count != b.beam_count:
         return False
@@ -132,7 +195,7 @@ def _same_beams(a: ScannerModel, b: ScannerModel) -> bool:
 
 def evaluate_recording(
     bag: str | Path,
-    model: str | Path | Localizer,
+    model: str | Path | Localizer | None,
     out_dir: str | Path,
     *,
     map_path: str | Path | None = None,
@@ -146,11 +209,11 @@ def evaluate_recording(
     (:class:`mapkit.evaluate.report.Report`: ``out_dir``, ``files``, ``summary``).
 
     ``model`` is a checkpoint path (the pose network, checked against ``map_path``), or any
-    :class:`~mapkit.localize.interface.Localizer` (then ``map_path`` is required and not checked).
+    :class:`~mapkit.localize.interface.Localizer` (then ``map_path`` is required and not
+    checked), for the method ``net``; ``None`` for the method ``correlative`` (then
+    ``map_path`` is required). ``options.method`` ``auto`` picks by that.
     Missing parent directories of ``out_dir`` are created when the report is written.
     """
-    import torch
-
     from mapkit.evaluate.groundtruth import REASONS, associate, ground_truth_frame, to_clean_frame
     from mapkit.evaluate.metrics import ScanResults
     from mapkit.evaluate.report import ReportSources, write_report
@@ -158,8 +221,6 @@ def evaluate_recording(
     from mapkit.recordings.laserscans import read_scans
     from mapkit.recordings.trajectories import read_ground_truth, read_map_frame
     from mapkit.scans.synth import grid_sha256
-    from mapkit.threads import choose_threads
-    from mapkit.train.infer import NetLocalizer
 
     opts = options or EvaluateOptions()
     say = warn or (lambda _m: None)
@@ -167,19 +228,33 @@ def evaluate_recording(
     bag, out_dir = Path(bag), Path(out_dir)
     if opts.max_dt_s < 0 or not math.isfinite(opts.max_dt_s):
         raise UsageError(f"--max-dt must be a finite number of seconds >= 0, got {opts.max_dt_s}")
-    device = resolve_device(opts.device)
+    method = resolve_method(opts.method, model)
+    if opts.heading not in ("auto", "gt", "model"):
+        raise UsageError(f"--heading must be auto, gt or model, got {opts.heading!r}")
+    device = resolve_device(opts.device) if method == "net" else None
+    if method == "correlative":
+        from mapkit.localize.calibrate import CalibrationOptions
+        from mapkit.localize.setup import surface_for
+
+        surface_for(opts.surface, False)  # a bad --surface is refused before any work
+        if opts.calibration is None:
+            CalibrationOptions(n_scans=opts.calibration_scans, seed=opts.seed)  # refuses bad counts
+        if map_path is None:
+            raise UsageError("--method correlative needs the map: evaluate BAG --map map.yaml")
     # refuse an existing report, or one below a file, before any work
     check_writable(out_dir, force=force)
 
     model_path: Path | None = None
-    loc: Localizer
+    loc: Localizer | None = None
     trained_map: dict[str, Any] | None = None
     if isinstance(model, (str, Path)):
+        from mapkit.train.infer import NetLocalizer
+
         model_path = Path(model)
-        net = NetLocalizer.from_checkpoint(model_path, device=device, batch_size=opts.batch_size)
+        net = NetLocalizer.from_checkpoint(model_path, device=device or "cpu", batch_size=opts.batch_size)
         trained_map = net.meta["dataset_meta"].get("map", {})
         loc = net
-    else:
+    elif model is not None:
         loc = model
     picked = ""
     if map_path is None:
@@ -195,40 +270,60 @@ def evaluate_recording(
         if opts.check_map:
             raise EvaluationError(msg + " (use --ignore-map-mismatch to evaluate anyway)")
         say("warning: " + msg)
+    if method == "correlative" and opts.calibration is not None:
+        from mapkit.localize.calibrate import Calibration
+
+        # refused early: before reading the bag
+        if Calibration.load(opts.calibration).map_sha256 != grid_sha256(m):
+            raise EvaluationError(
+                f"{opts.calibration}: calibrated for another map (its grid checksum differs)"
+            )
 
     heading = opts.heading
-    if heading == "auto":
-        heading = "gt" if loc.needs_yaw else "model"
-    if heading not in ("gt", "model"):
-        raise UsageError(f"--heading must be gt or model, got {opts.heading!r}")
-    if heading == "model" and loc.needs_yaw:
-        raise UsageError(
-            "this model was trained with the heading known and cannot estimate it: use --heading gt"
-        )
+    if loc is not None:
+        if heading == "auto":
+            heading = "gt" if loc.needs_yaw else "model"
+        if heading == "model" and loc.needs_yaw:
+            raise UsageError(
+                "this model was trained with the heading known and cannot estimate it: use --heading gt"
+            )
+    elif heading == "auto":
+        heading = "model"  # the correlative method estimates the heading: unknown by default
 
-    frame = ground_truth_frame(m, read_map_frame(bag), opts.gt_in, map_name=str(map_path))
-    if model_path is not None:
+    map_frame = read_map_frame(bag)
+    frame = ground_truth_frame(m, map_frame, opts.gt_in, map_name=str(map_path))
+    if device is not None:
         tell(f"device  {device}")
     tell(f"map     {map_path}{picked}")
 
     scans = read_scans(bag, opts.scan_topic, base_frame=opts.base_frame, progress=progress)
     if len(scans) == 0:
         raise EvaluationError(f"{bag}: the topic {scans.topic} holds no scans")
-    model_scanner = loc.scanner
     ranges = scans.ranges_m
-    if not _same_beams(scans.scanner, model_scanner):
-        ranges, mismatch = resample_to_model(ranges, scans.scanner, model_scanner)
-        say(
-            f"warning: the recording's beams ({scans.scanner.beam_count}) differ from the model's "
-            f"({model_scanner.beam_count}); resampled to the nearest beam "
-            f"(up to {math.degrees(mismatch):.2f} deg off)"
+    if loc is not None:
+        model_scanner = loc.scanner
+        if not _same_beams(scans.scanner, model_scanner):
+            ranges, mismatch = resample_to_model(ranges, scans.scanner, model_scanner)
+            say(
+                f"warning: the recording's beams ({scans.scanner.beam_count}) differ from the model's "
+                f"({model_scanner.beam_count}); resampled to the nearest beam "
+                f"(up to {math.degrees(mismatch):.2f} deg off)"
+            )
+        dxy = np.hypot(
+            scans.scanner.T_base_laser.x_m - model_scanner.T_base_laser.x_m,
+            scans.scanner.T_base_laser.y_m - model_scanner.T_base_laser.y_m,
         )
-    dxy = np.hypot(
-        scans.scanner.T_base_laser.x_m - model_scanner.T_base_laser.x_m,
-        scans.scanner.T_base_laser.y_m - model_scanner.T_base_laser.y_m,
-    )
-    if dxy > 0.01:
-        say(f"warning: the recording's laser mount differs from the model's by {dxy * 100:.0f} cm")
+        if dxy > 0.01:
+            say(f"warning: the recording's laser mount differs from the model's by {dxy * 100:.0f} cm")
+    else:
+        from mapkit.localize.decide import DecisionRule
+
+        need = DecisionRule().min_returns
+        if scans.scanner.beam_count < need:
+            raise UsageError(
+                f"the scanner on {scans.topic} has {scans.scanner.beam_count} beams; a scan needs at "
+                f"least {need} returns to be localized in a map, so none of its scans could be"
+            )
 
     traj = read_ground_truth(
         bag,
@@ -250,13 +345,92 @@ def evaluate_recording(
     T_map_laser = to_clean_frame(assoc.xy_yaw, frame.T_map_gt)  # (N, 3), NaN where no ground truth
     gt_base = se2_compose(T_map_laser, se2_inverse(scans.scanner.T_base_laser.as_array()))
     reasons = ["" if ok else REASONS[int(c)] for ok, c in zip(assoc.valid, assoc.reason, strict=True)]
-
-    torch.set_num_threads(choose_threads(opts.threads))
     rows = np.flatnonzero(assoc.valid)
     yaw = gt_base[rows, 2] if heading == "gt" else None
-    est = np.full((len(scans), 3), np.nan)
+
+    decisions: LocalizerDecisions | None = None
+    if loc is not None:
+        run = _localize_net(loc, ranges, rows, yaw, opts, progress)
+    else:
+        run, decisions = _localize_correlative(
+            m, scans.scanner, ranges, rows, yaw, opts, map_frame is not None, progress, say, tell
+        )
+    est = run.est
+    if heading == "gt":
+        est[rows, 2] = np.nan  # not estimated: the report measures no heading error
+    results = ScanResults(
+        stamps_ns=scans.stamp_ns,
+        gt_poses=gt_base,
+        est_poses=est,
+        skip_reasons=tuple(reasons),
+        heading_mode="gt" if heading == "gt" else "model",
+        latency_s=run.latency_s,
+        total_inference_s=run.total_s,
+        decisions=decisions,
+    )
+    opt_doc = {
+        **opts.as_dict(),
+        "method_resolved": method,
+        "heading_resolved": heading,
+        "scan_topic_resolved": scans.topic,
+        "ground_truth": traj.source,
+        "ground_truth_frame": frame.text,
+        "gt_in_resolved": frame.used,
+        "poses": "T_map_base: robot base in the map frame (ground truth carried from the laser "
+        "with the recording's mount)",
+        **run.options,
+    }
+    if device is not None:
+        opt_doc["device_resolved"] = device
+    return write_report(
+        out_dir,
+        results,
+        m,
+        sources=ReportSources(model_path=model_path, map_path=Path(map_path), bag_path=bag),
+        options=opt_doc,
+        force=force,
+        ranges_m=ranges,
+        scanner=scans.scanner if loc is None else loc.scanner,
+    )
+
+
+@dataclass(frozen=True)
+class _Run:
+    """What localizing gave: ``(N, 3)`` estimates (NaN rows where none), ``(N,)`` one-scan
+    latencies (NaN where not timed), the batched pass's time, and options to record."""
+
+    est: NDArray[np.float64]
+    latency_s: NDArray[np.float64]
+    total_s: float
+    options: dict[str, Any]
+
+
+def _advance(bar: Any) -> Callable[[int], None]:
+    """A ``progress(n_done)`` callback that moves a tqdm bar to ``n_done``."""
+
+    def step(done: int) -> None:
+        bar.update(done - bar.n)
+
+    return step
+
+
+def _localize_net(
+    loc: Localizer,
+    ranges: NDArray[np.float32],
+    rows: NDArray[np.intp],
+    yaw: NDArray[np.float64] | None,
+    opts: EvaluateOptions,
+    progress: bool,
+) -> _Run:
+    """The network (or any given Localizer): batched in chunks, then the latency probe."""
+    import torch
     from tqdm import tqdm
 
+    from mapkit.threads import choose_threads
+
+    n = ranges.shape[0]
+    torch.set_num_threads(choose_threads(opts.threads))
+    est = np.full((n, 3), np.nan)
     total_s = 0.0
     chunk = 2048  # scans per progress step (the localizer batches inside)
     with tqdm(total=rows.size, unit="scan", desc="localize", disable=not progress, leave=False) as bar:
@@ -267,44 +441,99 @@ def evaluate_recording(
             total_s += time.perf_counter() - t0
             est[part] = hyp.best()
             bar.update(part.size)
-    if heading == "gt":
-        est[rows, 2] = np.nan  # not estimated: the report measures no heading error
-    latency = np.full(len(scans), np.nan)
+    latency = np.full(n, np.nan)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        for i in rows[:LATENCY_SCANS]:
+        for k, i in enumerate(rows[:LATENCY_SCANS]):
             t1 = time.perf_counter()
-            loc.localize(ranges[i : i + 1], yaw_rad=None if yaw is None else gt_base[i : i + 1, 2])
+            loc.localize(ranges[i : i + 1], yaw_rad=None if yaw is None else yaw[k : k + 1])
             latency[i] = time.perf_counter() - t1
     finally:
         torch.set_num_threads(threads)
-    results = ScanResults(
-        stamps_ns=scans.stamp_ns,
-        gt_poses=gt_base,
-        est_poses=est,
-        skip_reasons=tuple(reasons),
-        heading_mode="gt" if heading == "gt" else "model",
-        latency_s=latency,
-        total_inference_s=total_s,
+    return _Run(est, latency, total_s, {"batched_inference_threads": threads})
+
+
+def _localize_correlative(
+    m: OccupancyMap,
+    scanner: ScannerModel,
+    ranges: NDArray[np.float32],
+    rows: NDArray[np.intp],
+    yaw: NDArray[np.float64] | None,
+    opts: EvaluateOptions,
+    simulated: bool,
+    progress: bool,
+    say: Callable[[str], None],
+    tell: Callable[[str], None],
+) -> tuple[_Run, LocalizerDecisions]:
+    """The correlative localizer: prepared (calibrated) for the map and the recording's scanner,
+    run on worker processes, then the latency probe in this process."""
+    from tqdm import tqdm
+
+    from mapkit.evaluate.metrics import CalibrationFigures, LocalizerDecisions
+    from mapkit.localize.calibrate import CalibrationOptions
+    from mapkit.localize.setup import prepare_localizer, surface_for
+    from mapkit.threads import choose_threads
+
+    n = ranges.shape[0]
+    surface = surface_for(opts.surface, simulated)
+    why = "given"
+    if opts.surface == "auto":
+        why = "auto: recorded by mapkit simulate" if simulated else "auto: a real recording"
+    tell(f"method  correlative, refinement surface {surface} ({why})")
+    threads = choose_threads(opts.threads)
+    cal_opts = (
+        None
+        if opts.calibration is not None
+        else CalibrationOptions(n_scans=opts.calibration_scans, seed=opts.seed)
     )
-    opt_doc = {
-        **opts.as_dict(),
-        "heading_resolved": heading,
-        "scan_topic_resolved": scans.topic,
-        "ground_truth": traj.source,
-        "ground_truth_frame": frame.text,
-        "gt_in_resolved": frame.used,
-        "device_resolved": device,
-        "poses": "T_map_base: robot base in the map frame (ground truth carried from the laser "
-        "with the recording's mount)",
-        "batched_inference_threads": threads,
+    n_cal = cal_opts.n_scans if cal_opts is not None else 0
+    with tqdm(
+        total=n_cal, unit="scan", desc="calibrate", disable=not progress or cal_opts is None, leave=False
+    ) as bar:
+        loc, cal = prepare_localizer(
+            m,
+            scanner,
+            surface=surface,
+            calibration=opts.calibration,
+            calibration_options=cal_opts,
+            workers=_workers_for(n_cal, threads),
+            progress=_advance(bar),
+        )
+    source = f"loaded from {opts.calibration}" if opts.calibration is not None else "calibrated now"
+    figures = CalibrationFigures.from_calibration(cal, source)
+    tell(
+        f"calib   {source} on {cal.n_scans} synthetic scans: {100 * cal.coverage:.1f} % confident at "
+        f"{100 * cal.precision:.1f} % precision (score >= {cal.rule.confident_score:.3f}, "
+        f"lead >= {cal.rule.confident_gap:.3f})"
+    )
+    if not cal.reached:
+        say(
+            f"warning: the calibration did not reach {100 * cal.target_precision:.1f} % precision on "
+            "the synthetic scans; the strictest rule was taken (confident flags are few)"
+        )
+    workers = _workers_for(rows.size, threads)
+    r = np.asarray(ranges[rows], dtype=np.float64)
+    t0 = time.perf_counter()
+    with tqdm(total=rows.size, unit="scan", desc="localize", disable=not progress, leave=False) as bar:
+        hyp = loc.localize_parallel(r, yaw_rad=yaw, workers=workers, progress=_advance(bar))
+    total_s = time.perf_counter() - t0
+    est = np.full((n, 3), np.nan)
+    est[rows] = hyp.best()
+    decisions = LocalizerDecisions.from_hypotheses(hyp, rows, n, calibration=figures)
+    # latency: one scan per call, one thread, this process; spread over the recording
+    k = min(rows.size, CORRELATIVE_LATENCY_SCANS)
+    pick = np.unique(np.linspace(0, rows.size - 1, k).round().astype(np.intp)) if k else rows[:0]
+    latency = np.full(n, np.nan)
+    for j in pick.tolist():
+        i = int(rows[j])
+        t1 = time.perf_counter()
+        loc.localize(r[j : j + 1], yaw_rad=None if yaw is None else yaw[j : j + 1])
+        latency[i] = time.perf_counter() - t1
+    doc = {
+        "surface_resolved": surface,
+        "calibration_resolved": source,
+        "localize_workers": workers,
+        "latency_scans": int(pick.size),
     }
-    return write_report(
-        out_dir,
-        results,
-        m,
-        sources=ReportSources(model_path=model_path, map_path=Path(map_path), bag_path=bag),
-        options=opt_doc,
-        force=force,
-    )
+    return _Run(est, latency, total_s, doc), decisions

@@ -15,6 +15,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from mapkit.errors import MapkitError, OutputExistsError, UsageError
 from mapkit.evaluate.cli import main as evaluate_main
+from mapkit.evaluate.cli import pick_method
 from mapkit.evaluate.run import (
     EvaluateOptions,
     EvaluationError,
@@ -45,16 +46,23 @@ SCANNER = scanner_preset("lds-01")
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """A small apartment, a model trained on it, and a 40-scan simulated drive through it."""
+def drive(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A small apartment and a 40-scan simulated drive through it."""
     root = tmp_path_factory.mktemp("evaluate")
     yaml_path = save_map(generate_apartment(2, size_m=(8.0, 6.0), seed=0), root / "apt.yaml")[0]
-    m = load_map(yaml_path)
+    bag = root / "run.mcap"
+    simulate(load_map(yaml_path), SCANNER, bag, SimulateOptions(n_scans=40, seed=1), threads=1)
+    return {"root": root, "map": yaml_path, "bag": bag}
+
+
+@pytest.fixture(scope="module")
+def world(drive: dict[str, Path]) -> dict[str, Path]:
+    """The drive, and a model trained on its apartment."""
+    root = drive["root"]
+    m = load_map(drive["map"])
     ds = synthesize(m, SCANNER, root / "ds", SynthOptions(n=3000, seed=0), threads=1).path
     model = train(ds, root / "model.pt", TINY, progress=False).best_path
-    bag = root / "run.mcap"
-    simulate(m, SCANNER, bag, SimulateOptions(n_scans=40, seed=1), threads=1)
-    return {"root": root, "map": yaml_path, "model": model, "bag": bag}
+    return {**drive, "model": model}
 
 
 def _rows(report: Path) -> list[dict[str, str]]:
@@ -381,3 +389,157 @@ def test_report_below_a_file_is_refused_before_any_work(world: dict[str, Path], 
         evaluate_recording(
             tmp_path / "missing.mcap", world["model"], tmp_path / "report" / "intel", map_path=world["map"]
         )
+
+
+# ----------------------------------------------------------------------------- --method correlative
+
+CORRELATIVE = EvaluateOptions(calibration_scans=40, threads=1)
+
+
+def test_correlative_end_to_end(drive: dict[str, Path]) -> None:
+    """No model: the map alone, heading unknown; the report carries the decisions."""
+    out = drive["root"] / "corr"
+    rep = evaluate_recording(
+        drive["bag"], None, out, map_path=drive["map"], options=CORRELATIVE, progress=False
+    )
+    files = {p.name for p in out.iterdir()}
+    assert {
+        "summary.json",
+        "errors.csv",
+        "index.html",
+        "precision_coverage.png",
+        "worst_hypotheses.png",
+    } <= files
+    assert len([f for f in files if f.endswith(".png")]) == 7
+    doc = json.loads((out / "summary.json").read_text())
+    assert doc["options"]["method_resolved"] == "correlative"
+    assert doc["options"]["heading_resolved"] == "model" and doc["heading_estimated"]
+    assert doc["options"]["surface_resolved"] == "boundary"  # a recording of mapkit simulate
+    assert doc["inputs"]["model"] is None
+    assert doc["scans"]["read"] == doc["scans"]["evaluated"] == 40
+    # noise-free simulated scans in their own map: (nearly) every scan right
+    assert doc["success_rate"]["within_0.25_m_and_5_deg"] >= 0.9
+    assert doc["position_error_m"]["median"] < 0.05 and doc["heading_error_deg"]["median"] < 1.0
+    conf = doc["confidence"]
+    assert 0.0 < conf["coverage"] <= 1.0 and conf["precision"] >= 0.9
+    assert conf["calibration"]["n_scans"] == 40 and conf["calibration"]["source"] == "calibrated now"
+    assert abs(doc["mean_error_vector_cm"]["x"]) < 2.0 and abs(doc["mean_error_vector_cm"]["y"]) < 2.0
+    assert doc["latency"]["median_ms"] > 0 and doc["options"]["latency_scans"] == 40
+    assert rep.summary.confidence is not None and rep.summary.pose_success is not None
+    # errors.csv: every scan with its score, flags, runner-up and covariance
+    rows = _rows(out)
+    assert len(rows) == 40
+    assert all(0.0 <= float(r["score"]) <= 1.0 and r["confident"] in ("true", "false") for r in rows)
+    assert all(float(r["cov_xx"]) > 0 and float(r["cov_yy"]) > 0 for r in rows)
+    assert sum(r["confident"] == "true" for r in rows) == conf["confident"]
+    page = (out / "index.html").read_text()
+    assert "Confidence" in page and "within 0.25 m and 5°" in page
+
+
+def test_correlative_command_line(
+    drive: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "rep"
+    args = [str(drive["bag"]), "--map", str(drive["map"]), "--calibration-scans", "40", "--threads", "1"]
+    assert evaluate_main([*args, "-o", str(out), "--quiet"]) == 0  # --map alone: correlative
+    text = capsys.readouterr().out
+    lines = text.splitlines()
+    assert "method  correlative, refinement surface boundary (auto: recorded by mapkit simulate)" in lines
+    assert any(line.startswith("calib   calibrated now on 40 synthetic scans: ") for line in lines)
+    assert "model   " not in text and "device  " not in text  # no torch, no model
+    assert "confidence: " in text and "within 0.25 m and 5°" in text
+    # a saved calibration of this map and scanner is reused; one of another map is refused
+    from mapkit.localize.calibrate import CalibrationOptions
+    from mapkit.localize.setup import prepare_localizer
+
+    scanner = read_scans(drive["bag"]).scanner
+    _, cal = prepare_localizer(
+        load_map(drive["map"]), scanner, calibration_options=CalibrationOptions(n_scans=20)
+    )
+    cal_file = cal.save(tmp_path / "calibration.json")
+    assert (
+        evaluate_main(
+            [
+                str(drive["bag"]),
+                "--map",
+                str(drive["map"]),
+                "--calibration",
+                str(cal_file),
+                "-o",
+                str(tmp_path / "rep2"),
+                "--quiet",
+                "--surface",
+                "centre",
+            ]
+        )
+        == 0
+    )
+    doc = json.loads((tmp_path / "rep2" / "summary.json").read_text())
+    assert doc["options"]["calibration_resolved"] == f"loaded from {cal_file}"
+    assert doc["options"]["surface_resolved"] == "centre"
+    assert doc["confidence"]["calibration"]["n_scans"] == 20
+    capsys.readouterr()
+    other = save_map(generate_apartment(2, size_m=(8.0, 6.0), seed=5), tmp_path / "other.yaml")[0]
+    assert (
+        evaluate_main(
+            [
+                str(drive["bag"]),
+                "--map",
+                str(other),
+                "--calibration",
+                str(cal_file),
+                "-o",
+                str(tmp_path / "r3"),
+                "--quiet",
+            ]
+        )
+        == 2
+    )
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "calibrated for another map" in err
+    assert not (tmp_path / "r3").exists()
+
+
+def test_method_choice_and_refusals(
+    drive: dict[str, Path],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    monkeypatch.chdir(tmp_path)  # no mapkit.yaml here
+    m, p = Path("m.pt"), Path("map.yaml")
+    assert pick_method(None, m, None) == "net" and pick_method(None, m, p) == "net"
+    assert pick_method(None, None, None) == "net"  # the model in mapkit.yaml, as before
+    assert pick_method(None, None, p) == "correlative"
+    assert pick_method("correlative", None, None) == "correlative"
+    bag, mp = str(drive["bag"]), str(drive["map"])
+    cases = [
+        ([bag, "--method", "net", "--map", mp], "--method net needs one: evaluate BAG --model model.pt"),
+        ([bag, "--method", "correlative", "--model", "m.pt", "--map", mp], "--model is for --method net"),
+        ([bag, "--model", "m.pt", "--surface", "centre"], "--surface: only for --method correlative"),
+        ([bag, "--map", mp, "--calibration-scans", "5"], "calibration needs at least 20 scans"),
+        ([bag, "--method", "correlative"], "--method correlative needs one: evaluate BAG --map map.yaml"),
+    ]
+    for argv, match in cases:
+        assert evaluate_main([*argv, "-o", str(tmp_path / "r"), "--quiet"]) == 2, argv
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("evaluate: error:") and match in err, err
+    assert not (tmp_path / "r").exists()
+    with pytest.raises(UsageError, match="--method net needs a model"):
+        evaluate_recording(
+            drive["bag"],
+            None,
+            tmp_path / "r",
+            map_path=drive["map"],
+            options=EvaluateOptions(method="net"),
+            progress=False,
+        )
+    # a bag whose scans the map cannot take: one line, nothing written
+    few = ScanSpec(angle_min=0.0, angle_increment=2 * math.pi / 10, count=10, range_min=0.12, range_max=3.5)
+    near = PoseTopic(poses=tuple((T0_NS + k * 100_000_000, 1.0, 1.0, 0.0) for k in range(3)))
+    small = _bag(tmp_path, "few.mcap", scans=(few,), poses=(near,))
+    with pytest.raises(UsageError, match="has 10 beams; a scan needs at least 20 returns"):
+        evaluate_recording(
+            small, None, tmp_path / "r", map_path=drive["map"], options=CORRELATIVE, progress=False
+        )
+    assert not (tmp_path / "r").exists()

@@ -10,15 +10,22 @@ import pytest
 
 from mapkit.errors import MapkitError
 from mapkit.evaluate.metrics import (
+    CalibrationFigures,
     ErrorStats,
+    LocalizerDecisions,
     NoLocalizedScansError,
     ScanResults,
     heading_errors_deg,
     latency_stats,
+    mean_error_vector,
+    pose_success_mask,
     position_errors_m,
+    precision_coverage_curve,
+    reason_kind,
     success_rates,
     summarize,
 )
+from mapkit.localize.interface import Hypotheses
 
 NAN = math.nan
 
@@ -100,10 +107,15 @@ def test_summary_with_skipped_scans() -> None:
     json.dumps(d, allow_nan=False)
     assert d["scans"] == {
         "read": 6,
+        "evaluated": 3,
         "localized": 3,
+        "not_localized": 0,
+        "not_localized_reasons": {},
         "skipped": 3,
         "skipped_reasons": {"no ground truth": 2, "too few returns": 1},
     }
+    assert d["confidence"] is None  # a localizer that does not decide
+    assert d["success_rate"]["within_0.25_m_and_5_deg"] is None  # heading not estimated
     assert d["heading_error_deg"] is None
     assert d["success_rate"]["within_5_deg"] is None
     assert d["success_rate"]["within_0.5_m"] == pytest.approx(2 / 3)
@@ -189,3 +201,159 @@ def test_latency_from_a_total_only() -> None:
     assert s.latency.scans_per_s == pytest.approx(4.0)
     assert latency_stats(None) is None
     assert summarize(results(gt, est, ["", "", "x"])).latency is None
+
+
+# ----------------------------------------------------------------------------- a localizer that decides
+
+
+def decisions(
+    n: int,
+    *,
+    score: list[float],
+    confident: list[bool],
+    ambiguous: list[bool] | None = None,
+    reasons: list[str] | None = None,
+) -> LocalizerDecisions:
+    return LocalizerDecisions(
+        score=np.array(score, dtype=np.float64),
+        runner_up_poses=np.full((n, 3), NAN),
+        runner_up_score=np.full(n, NAN),
+        covariance=np.full((n, 3, 3), NAN),
+        confident=np.array(confident),
+        ambiguous=np.array(ambiguous if ambiguous is not None else [False] * n),
+        reasons=reasons if reasons is not None else [""] * n,
+    )
+
+
+def test_pose_success_needs_position_and_heading() -> None:
+    err_m = [0.1, 0.1, 0.3, 0.3, NAN, 0.25]
+    err_deg = [1.0, -6.0, 1.0, 9.0, NAN, -5.0]
+    np.testing.assert_array_equal(pose_success_mask(err_m, err_deg), [True, False, False, False, False, True])
+    np.testing.assert_array_equal(pose_success_mask(err_m, None), [True, True, False, False, False, True])
+
+
+def test_not_localized_scans_are_misses_in_every_success_rate() -> None:
+    """Five scans with ground truth: two good, one off by 8 degrees, one 0.3 m off, one not
+    localized; one more without ground truth (skipped, not counted)."""
+    d = math.radians
+    gt = [[0, 0, 0]] * 5 + [[NAN, NAN, NAN]]
+    est = [
+        [0.1, 0, d(1.0)],
+        [0, 0.2, d(-2.0)],
+        [0, 0, d(8.0)],
+        [0.3, 0, 0],
+        [NAN, NAN, NAN],
+        [NAN, NAN, NAN],
+    ]
+    dec = decisions(
+        6,
+        score=[0.9, 0.8, 0.7, 0.6, NAN, NAN],
+        confident=[True, True, True, False, False, False],
+        ambiguous=[False, False, False, True, False, False],
+        reasons=["", "", "", "", "too few returns (5 < 20)", ""],
+    )
+    r = results(gt, est, [""] * 5 + ["no ground truth"], heading_mode="model", decisions=dec)
+    np.testing.assert_array_equal(r.localized, [True, True, True, True, False, False])
+    np.testing.assert_array_equal(r.not_localized, [False, False, False, False, True, False])
+    s = summarize(r)
+    c = s.counts
+    assert (c.read, c.evaluated, c.localized, c.not_localized, c.skipped) == (6, 5, 4, 1, 1)
+    assert c.not_localized_reasons == (("too few returns", 1),)
+    # over the 5 evaluated scans: the not-localized one is a miss everywhere
+    assert [(r.count, r.total) for r in s.position_success] == [(2, 5), (3, 5), (4, 5), (4, 5)]
+    assert [(h.count, h.total) for h in s.heading_success] == [(3, 5)]
+    assert s.pose_success is not None
+    assert (s.pose_success.key, s.pose_success.count, s.pose_success.total) == (
+        "within_0.25_m_and_5_deg",
+        2,
+        5,
+    )
+    # the error statistics are over the localized scans only
+    assert s.position_error_m.count == 4
+    assert s.heading_error_deg is not None
+    assert s.heading_error_deg.median == pytest.approx(1.5)
+    assert s.heading_error_deg.p99 == pytest.approx(np.percentile([1, 2, 8, 0], 99))
+    # confidence: 3 of 5 flagged, 2 of them a pose success (the third is 8 degrees off)
+    conf = s.confidence
+    assert conf is not None
+    assert (conf.confident, conf.confident_correct, conf.ambiguous) == (3, 2, 1)
+    assert conf.coverage == pytest.approx(3 / 5) and conf.precision == pytest.approx(2 / 3)
+    doc = s.to_dict()
+    json.dumps(doc, allow_nan=False)
+    assert doc["success_rate"]["within_0.25_m_and_5_deg"] == pytest.approx(0.4)
+    assert doc["success_rate"]["within_0.25_m"] == pytest.approx(0.6)
+    assert doc["scans"]["not_localized_reasons"] == {"too few returns": 1}
+    assert doc["confidence"]["coverage"] == pytest.approx(0.6)
+    assert doc["confidence"]["precision"] == pytest.approx(2 / 3)
+    assert doc["confidence"]["ambiguous"] == 1
+    assert doc["confidence"]["calibration"] is None
+
+
+def test_all_not_localized_is_a_clear_error() -> None:
+    gt = [[0, 0, 0]] * 2
+    dec = decisions(2, score=[NAN, NAN], confident=[False, False], reasons=["nothing matches: 3%", "x"])
+    with pytest.raises(NoLocalizedScansError, match=r"no scan was localized: all 2 .*nothing matches: 1"):
+        summarize(results(gt, [[NAN] * 3] * 2, heading_mode="model", decisions=dec))
+
+
+def test_precision_coverage_curve_by_hand() -> None:
+    score = [0.9, 0.8, 0.8, 0.7, NAN, 0.5]
+    correct = [True, True, False, True, False, False]
+    c = precision_coverage_curve(score, correct, total=6)
+    np.testing.assert_allclose(c.threshold, [0.9, 0.8, 0.7, 0.5])  # equal scores flagged together
+    np.testing.assert_allclose(c.coverage, [1 / 6, 3 / 6, 4 / 6, 5 / 6])
+    np.testing.assert_allclose(c.precision, [1.0, 2 / 3, 3 / 4, 3 / 5])
+    assert np.all(np.diff(c.coverage) > 0) and np.all(np.diff(c.threshold) < 0)
+    assert c.best_coverage(0.7) == pytest.approx(4 / 6)
+    assert c.best_coverage(1.0) == pytest.approx(1 / 6)
+    rng = np.random.default_rng(0)
+    s = rng.random(500)
+    big = precision_coverage_curve(s, rng.random(500) < s, total=600)
+    assert np.all(np.diff(big.coverage) >= 0) and big.coverage[-1] == pytest.approx(500 / 600)
+    assert precision_coverage_curve([NAN], [False], total=1).coverage.size == 0
+
+
+def test_mean_error_vector_over_the_scans_within_a_quarter_metre() -> None:
+    gt = np.zeros((4, 3))
+    est = np.array([[0.02, -0.01, 0], [0.04, 0.03, 0], [1.0, 1.0, 0], [NAN, NAN, NAN]])
+    v = mean_error_vector(gt, est)
+    assert (v.x_cm, v.y_cm, v.scans) == (pytest.approx(3.0), pytest.approx(1.0), 2)
+    assert v.to_dict() == {"x": pytest.approx(3.0), "y": pytest.approx(1.0), "scans": 2, "within_m": 0.25}
+    assert mean_error_vector(gt[:1], est[2:3]).scans == 0
+    s = summarize(results(gt.tolist(), est.tolist(), ["", "", "", "no ground truth"]))
+    assert s.to_dict()["mean_error_vector_cm"]["x"] == pytest.approx(3.0)
+
+
+def test_decisions_from_hypotheses_are_scattered_to_their_scans() -> None:
+    poses = np.array(
+        [
+            [[1.0, 2.0, 0.1], [5.0, 5.0, 0.0]],
+            [[NAN, NAN, NAN], [NAN, NAN, NAN]],
+        ]
+    )
+    hyp = Hypotheses(
+        poses,
+        np.array([[0.9, 0.4], [NAN, NAN]]),
+        True,
+        covariance=np.stack([np.eye(3) * 1e-4, np.full((3, 3), NAN)]),
+        confident=np.array([True, False]),
+        ambiguous=np.array([False, False]),
+        reasons=("", "too few returns (3 < 20)"),
+    )
+    cal = CalibrationFigures(400, 0.98, 0.95, 0.997, True, 0.995, 0.6, 0.05, "calibrated now")
+    d = LocalizerDecisions.from_hypotheses(hyp, [3, 1], 4, calibration=cal)
+    np.testing.assert_allclose(d.score, [NAN, NAN, NAN, 0.9])
+    np.testing.assert_allclose(d.runner_up_poses[3], [5.0, 5.0, 0.0])
+    assert d.runner_up_score[3] == 0.4
+    np.testing.assert_array_equal(d.confident, [False, False, False, True])
+    assert d.reasons == ("", "too few returns (3 < 20)", "", "")
+    assert d.covariance[3, 0, 0] == pytest.approx(1e-4) and np.isnan(d.covariance[0]).all()
+    assert d.calibration is cal
+    with pytest.raises(ValueError, match="1 rows for 2 scans"):
+        LocalizerDecisions.from_hypotheses(hyp, [1], 4)
+
+
+def test_reason_kinds_leave_the_figures_out() -> None:
+    assert reason_kind("too few returns (12 < 20)") == "too few returns"
+    assert reason_kind("nothing matches: the best pose explains 20% of the beams") == "nothing matches"
+    assert reason_kind("no candidate pose in the free space") == "no candidate pose in the free space"

@@ -15,7 +15,13 @@ import pytest
 
 from mapkit.errors import OutputExistsError, UsageError
 from mapkit.evaluate import report as rep
-from mapkit.evaluate.metrics import NoLocalizedScansError, ScanResults, summarize
+from mapkit.evaluate.metrics import (
+    CalibrationFigures,
+    LocalizerDecisions,
+    NoLocalizedScansError,
+    ScanResults,
+    summarize,
+)
 from mapkit.evaluate.report import (
     CSV_COLUMNS,
     PICTURES,
@@ -27,11 +33,15 @@ from mapkit.evaluate.report import (
 )
 from mapkit.geometry import Pose2D, wrap_angle
 from mapkit.occupancy.occmap import OccupancyMap, save_map
+from mapkit.scans.scanner import ScannerModel
 from tests.conftest import box_map
 
 N = 40
 T0_NS = 1_700_000_000_123_456_789
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+#: The pictures of a localizer that does not decide (the network); one that does adds the rest.
+DECIDED_ONLY = ("precision_coverage.png", "worst_hypotheses.png")
+NET_PICTURES = tuple(f for f, _, _ in PICTURES if f not in DECIDED_ONLY)
 
 
 def make_results(*, heading_mode: str = "model", n: int = N) -> ScanResults:
@@ -53,6 +63,50 @@ def make_results(*, heading_mode: str = "model", n: int = N) -> ScanResults:
     lat = np.full(n, 0.002)
     lat[[5, 6, 20]] = np.nan
     return ScanResults(stamps, gt, est, reasons, heading_mode=heading_mode, latency_s=lat)
+
+
+SCANNER = ScannerModel.from_increment("ring36", -math.pi, 2 * math.pi / 36, 36, 0.1, 5.0)
+CAL = CalibrationFigures(400, 0.97, 0.93, 0.996, True, 0.995, 0.62, 0.04, "calibrated now")
+
+
+def make_decided_results() -> tuple[ScanResults, np.ndarray]:
+    """:func:`make_results` as a deciding localizer reports it: scores, runner-up, covariance,
+    flags; scan 30 has ground truth but no pose (too few returns). Also ``(N, 36)`` ranges."""
+    base = make_results()
+    n = base.n_scans
+    rng = np.random.default_rng(1)
+    est = base.est_poses.copy()
+    est[30] = np.nan
+    score = np.clip(0.95 - 0.5 * np.nan_to_num(base.error_m, nan=0.0) + rng.normal(0, 0.01, n), 0, 1)
+    score[[5, 6, 20, 30]] = np.nan
+    runner = base.gt_poses + np.array([1.5, -0.5, 0.3])
+    cov = np.tile(np.diag([1e-4, 1e-4, 3e-5]), (n, 1, 1))
+    reasons = [""] * n
+    reasons[30] = "too few returns (7 < 20)"
+    ran = np.array([r == "" for r in base.skip_reasons])
+    posed = ran & (np.arange(n) != 30)
+    dec = LocalizerDecisions(
+        score=score,
+        runner_up_poses=np.where(posed[:, None], runner, np.nan),
+        runner_up_score=np.where(posed, score - 0.2, np.nan),
+        covariance=np.where(posed[:, None, None], cov, np.nan),
+        confident=ran & (np.nan_to_num(score) > 0.9),
+        ambiguous=np.isin(np.arange(n), [3, 4]),
+        reasons=reasons,
+        calibration=CAL,
+    )
+    results = ScanResults(
+        base.stamps_ns,
+        base.gt_poses,
+        est,
+        base.skip_reasons,
+        heading_mode="model",
+        latency_s=base.latency_s,
+        decisions=dec,
+    )
+    ranges = np.full((n, 36), 1.2)
+    ranges[:, ::5] = np.inf  # no return
+    return results, ranges
 
 
 @pytest.fixture(scope="module")
@@ -88,9 +142,9 @@ def test_all_files_exist(written: tuple[Path, ScanResults]) -> None:
     out, _ = written
     names = {p.name for p in out.iterdir()}
     expected = {"summary.json", "errors.csv", "trajectory_est.tum", "trajectory_gt.tum", "index.html"}
-    expected |= {f for f, _, _ in PICTURES}
+    expected |= set(NET_PICTURES)
     assert names == expected
-    for f, _, _ in PICTURES:
+    for f in NET_PICTURES:
         assert (out / f).read_bytes()[:8] == PNG_MAGIC
     assert not list(out.parent.glob(".*partial"))
     assert out.stat().st_mode & 0o755 == 0o755  # readable by others, not mkdtemp's 0o700
@@ -112,10 +166,15 @@ def test_summary_json(written: tuple[Path, ScanResults]) -> None:
     assert doc["tool"]["version"]
     assert doc["scans"] == {
         "read": N,
+        "evaluated": N - 3,
         "localized": N - 3,
+        "not_localized": 0,
+        "not_localized_reasons": {},
         "skipped": 3,
         "skipped_reasons": {"no ground truth within 0.05 s": 2, "too few returns": 1},
     }
+    assert doc["confidence"] is None  # the network decides nothing
+    assert set(doc["mean_error_vector_cm"]) == {"x", "y", "scans", "within_m"}
     assert set(doc["position_error_m"]) == {"mean", "median", "rmse", "p90", "p99", "max"}
     assert doc["position_error_m"]["max"] == pytest.approx(float(np.nanmax(results.error_m)))
     assert set(doc["heading_error_deg"]) == {"mean", "median", "rmse", "p90", "p99", "max"}
@@ -125,6 +184,7 @@ def test_summary_json(written: tuple[Path, ScanResults]) -> None:
         "within_0.5_m",
         "within_1_m",
         "within_5_deg",
+        "within_0.25_m_and_5_deg",
     }
     assert doc["latency"]["median_ms"] == pytest.approx(2.0)
     assert doc["latency"]["scans_per_s"] == pytest.approx(500.0)
@@ -196,7 +256,7 @@ def test_index_html_references_each_picture(written: tuple[Path, ScanResults]) -
     page = (out / "index.html").read_text()
     assert page.startswith("<!DOCTYPE html>")
     srcs = re.findall(r'<img src="([^"]+)"', page)
-    assert sorted(srcs) == sorted(f for f, _, _ in PICTURES)
+    assert sorted(srcs) == sorted(NET_PICTURES)
     for s in srcs:
         assert not s.startswith(("/", "http")) and (out / s).is_file()
     for f in ("summary.json", "errors.csv", "trajectory_est.tum", "trajectory_gt.tum"):
@@ -326,5 +386,88 @@ def test_one_scan_with_zero_error_still_draws(tmp_path: Path, room: OccupancyMap
     gt = np.array([[1.0, 1.0, 0.5], [np.nan] * 3])
     r = ScanResults(np.array([0, 10], np.int64), gt, gt.copy(), ["", "no ground truth"], heading_mode="model")
     write_report(tmp_path / "rep", r, room)
-    for f, _, _ in PICTURES:
+    for f in NET_PICTURES:
         assert (tmp_path / "rep" / f).read_bytes()[:8] == PNG_MAGIC
+
+
+# ----------------------------------------------------------------------------- a localizer that decides
+
+
+@pytest.fixture(scope="module")
+def decided(tmp_path_factory: pytest.TempPathFactory, room: OccupancyMap) -> tuple[Path, ScanResults]:
+    out = tmp_path_factory.mktemp("decided") / "report"
+    results, ranges = make_decided_results()
+    write_report(out, results, room, options={"method": "correlative"}, ranges_m=ranges, scanner=SCANNER)
+    return out, results
+
+
+def test_decided_report_has_the_confidence_pictures(decided: tuple[Path, ScanResults]) -> None:
+    out, _ = decided
+    for f, _, _ in PICTURES:
+        assert (out / f).read_bytes()[:8] == PNG_MAGIC, f
+    page = (out / "index.html").read_text()
+    assert sorted(re.findall(r'<img src="([^"]+)"', page)) == sorted(f for f, _, _ in PICTURES)
+    for text in ("Confidence", "confident precision", "ambiguous", "not localized", "mean error vector"):
+        assert text in page, text
+    assert "within 0.25 m and 5°" in page
+    assert "<script" not in page and "http" not in page
+
+
+def test_decided_summary_json(decided: tuple[Path, ScanResults]) -> None:
+    out, results = decided
+    doc = json.loads((out / "summary.json").read_text())
+    assert doc["scans"]["not_localized"] == 1 and doc["scans"]["evaluated"] == N - 3
+    assert doc["scans"]["not_localized_reasons"] == {"too few returns": 1}
+    conf = doc["confidence"]
+    ev = results.evaluated
+    flagged = results.decisions.confident & results.localized  # type: ignore[union-attr]
+    assert conf["confident"] == int(flagged.sum())
+    assert conf["coverage"] == pytest.approx(flagged.sum() / ev.sum())
+    good = flagged & results.pose_success
+    assert conf["precision"] == pytest.approx(good.sum() / flagged.sum())
+    assert conf["ambiguous"] == 2
+    assert conf["calibration"]["coverage"] == 0.93 and conf["calibration"]["n_scans"] == 400
+    # the not-localized scan is a miss: the rates are over the N - 3 evaluated scans
+    within = (results.error_m[results.localized] <= 0.25).sum()
+    assert doc["success_rate"]["within_0.25_m"] == pytest.approx(within / (N - 3))
+    assert doc["success_rate"]["within_0.25_m_and_5_deg"] == pytest.approx(
+        results.pose_success.sum() / (N - 3)
+    )
+    assert set(doc["heading_error_deg"]) >= {"mean", "median", "p99"}
+    assert doc["mean_error_vector_cm"]["scans"] == int(within)
+
+
+def test_decided_errors_csv(decided: tuple[Path, ScanResults]) -> None:
+    out, results = decided
+    with open(out / "errors.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert tuple(rows[0]) == CSV_COLUMNS
+    miss = rows[30]
+    assert miss["not_localized_reason"] == "too few returns (7 < 20)" and miss["skip_reason"] == ""
+    assert miss["est_x_m"] == miss["error_m"] == miss["score"] == miss["cov_xx"] == ""
+    assert miss["confident"] == "false"
+    assert rows[5]["confident"] == "" and rows[5]["skip_reason"]  # never ran: no flags
+    ok = rows[0]
+    assert ok["confident"] in ("true", "false") and ok["ambiguous"] == "false"
+    assert rows[3]["ambiguous"] == "true"
+    assert float(ok["score"]) == pytest.approx(results.decisions.score[0], abs=1e-4)  # type: ignore[union-attr]
+    assert float(ok["runner_up_x_m"]) == pytest.approx(results.gt_poses[0, 0] + 1.5, abs=1e-6)
+    assert float(ok["cov_xx"]) == pytest.approx(1e-4) and float(ok["cov_xy"]) == 0.0
+    assert float(ok["cov_yawyaw"]) == pytest.approx(3e-5)
+
+
+def test_decided_terminal_summary() -> None:
+    results, _ = make_decided_results()
+    text = format_summary(summarize(results))
+    assert "1 not localized (too few returns: 1)" in text.splitlines()[0]
+    assert "success (not localized = miss):" in text and "within 0.25 m and 5°" in text
+    assert "confidence: " in text and "calibration: 93.0 % at 99.6 % on 400 synthetic scans" in text
+    assert "mean error vector: x " in text
+
+
+def test_net_report_has_no_confidence_columns_filled(written: tuple[Path, ScanResults]) -> None:
+    out, _ = written
+    with open(out / "errors.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert all(r["score"] == r["confident"] == r["runner_up_x_m"] == r["cov_xx"] == "" for r in rows)
+    assert "Confidence" not in (out / "index.html").read_text()

@@ -19,6 +19,23 @@ if ! /sbin/ldconfig -p 2>/dev/null | grep -q 'libusb-1\.0\.so\.0'; then
     fi
 fi
 
+# Debian's chromium renders the evaluation report in a test (tests/test_report_browser.py,
+# which skips without it); optional: the install goes on when it cannot be had.
+if [ ! -x /usr/bin/chromium ]; then
+    chromium_missing="install: warning: chromium is not installed; the browser test of the report will be skipped"
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+        echo "install: chromium is missing; installing it with apt-get (for the report's browser test)"
+        { apt-get update -qq >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } \
+            || echo "$chromium_missing (apt-get install chromium failed)" >&2
+    elif command -v sudo >/dev/null && sudo -n true 2>/dev/null && command -v apt-get >/dev/null; then
+        echo "install: chromium is missing; installing it with sudo apt-get (for the report's browser test)"
+        { sudo -n apt-get update -qq >/dev/null && sudo -n DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } \
+            || echo "$chromium_missing (sudo apt-get install chromium failed)" >&2
+    else
+        echo "$chromium_missing (run: sudo apt-get install chromium)" >&2
+    fi
+fi
+
 if [ ! -x "$VENV/bin/python" ]; then
     echo "install: creating $VENV"
     "$PYTHON" -m venv "$VENV"
