@@ -64,6 +64,7 @@ from mapkit.evaluate.metrics import (
     summarize,
 )
 from mapkit.fileio import atomic_directory, sha256_file
+from mapkit.formats import json_safe, tum_text
 from mapkit.occupancy.occmap import OccupancyMap
 from mapkit.scans.scanner import ScannerModel
 
@@ -76,9 +77,7 @@ __all__ = [
     "format_summary",
     "index_html",
     "sha256_path",
-    "stamp_ns_to_tum",
     "summary_dict",
-    "tum_text",
     "write_report",
 ]
 
@@ -162,37 +161,6 @@ def sha256_path(path: Path) -> str:
     return h.hexdigest()
 
 
-def stamp_ns_to_tum(stamp_ns: int) -> str:
-    """Integer nanoseconds -> seconds with all nine decimals: ``1234567890123`` -> ``"1234.567890123"``."""
-    sign = "-" if stamp_ns < 0 else ""
-    s, ns = divmod(abs(int(stamp_ns)), 1_000_000_000)
-    return f"{sign}{s}.{ns:09d}"
-
-
-def tum_text(stamps_ns: ArrayLike, poses: ArrayLike) -> str:
-    """TUM trajectory text: ``(K,)`` int64 stamps and ``(K, 3)`` ``[x_m, y_m, yaw_rad]`` poses.
-
-    One line ``timestamp tx ty tz qx qy qz qw`` per pose (z = 0, quaternion about z), after
-    one ``#`` header line, which evo skips. Rows are written in the order given.
-    """
-    t = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
-    p = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
-    if p.shape[0] != t.shape[0]:
-        raise ValueError(f"{t.shape[0]} stamps for {p.shape[0]} poses")
-    if not np.isfinite(p).all():
-        raise ValueError("TUM poses must be finite")
-    half = 0.5 * p[:, 2]
-    qz, qw = np.sin(half), np.cos(half)
-    lines = ["# timestamp tx ty tz qx qy qz qw"]
-    lines += [
-        f"{stamp_ns_to_tum(int(s))} {x:.9f} {y:.9f} 0 0 0 {z:.12f} {w:.12f}"
-        for s, x, y, z, w in zip(
-            t.tolist(), p[:, 0].tolist(), p[:, 1].tolist(), qz.tolist(), qw.tolist(), strict=True
-        )
-    ]
-    return "\n".join(lines) + "\n"
-
-
 def _tum_trajectories(results: ScanResults) -> tuple[str, str]:
     """(estimated, ground truth) TUM texts, in stamp order."""
     order = np.argsort(results.stamps_ns, kind="stable")
@@ -274,21 +242,6 @@ def errors_csv_text(results: ScanResults) -> str:
     return "\n".join(rows) + "\n"
 
 
-def _json_safe(value: Any) -> Any:
-    """Non-finite floats -> None (JSON has no NaN), Paths -> str, tuples -> lists, recursively."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, Mapping):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, Path):
-        return str(value)
-    if isinstance(value, np.generic):
-        return _json_safe(value.item())
-    return value
-
-
 def _source_info(path: Path | None) -> dict[str, Any] | None:
     if path is None:
         return None
@@ -328,7 +281,7 @@ def summary_dict(
     """The content of summary.json: tool, inputs, options, then the metrics (``summary.to_dict()``)."""
     from mapkit import __version__
 
-    doc: dict[str, Any] = _json_safe(
+    doc: dict[str, Any] = json_safe(
         {
             "tool": {"name": "mapkit evaluate", "version": __version__},
             "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
@@ -605,7 +558,7 @@ def index_html(
                 _row(key, str(info.get("path", "")), f"sha256 {str(info.get('sha256', ''))[:16]}…", num=False)
             )
     opt_rows = [
-        _row(str(k), v if isinstance(v, str) else json.dumps(_json_safe(v)), num=False)
+        _row(str(k), v if isinstance(v, str) else json.dumps(json_safe(v)), num=False)
         for k, v in (options or {}).items()
     ]
     figs = []

@@ -50,6 +50,7 @@ CORE = [
     "mapkit.recordings.simulate",
     "mapkit.occupancy.degrade",
     "mapkit.warmup",
+    "mapkit.formats",
     "mapkit.evaluate.groundtruth",
     "mapkit.evaluate.metrics",
 ]

@@ -27,10 +27,9 @@ from mapkit.evaluate.report import (
     PICTURES,
     ReportSources,
     format_summary,
-    stamp_ns_to_tum,
-    tum_text,
     write_report,
 )
+from mapkit.formats import stamp_ns_to_tum, tum_text
 from mapkit.geometry import Pose2D, wrap_angle
 from mapkit.occupancy.occmap import OccupancyMap, save_map
 from mapkit.scans.scanner import ScannerModel

@@ -67,7 +67,6 @@ __all__ = [
     "localize_recording",
     "poses_csv_text",
     "reason_kind",
-    "tum_text",
     "workers_for",
 ]
 
@@ -192,37 +191,6 @@ class LocalizeResult:
 # ------------------------------------------------------------------ the text outputs
 
 
-def _stamp_s(stamp_ns: int) -> str:
-    """Integer nanoseconds -> seconds with all nine decimals (``1234567890123`` -> ``1234.567890123``)."""
-    sign = "-" if stamp_ns < 0 else ""
-    s, ns = divmod(abs(int(stamp_ns)), 1_000_000_000)
-    return f"{sign}{s}.{ns:09d}"
-
-
-def tum_text(stamps_ns: ArrayLike, poses: ArrayLike) -> str:
-    """TUM trajectory text: ``(K,)`` integer stamps and ``(K, 3)`` finite ``[x_m, y_m, yaw_rad]``.
-
-    One ``stamp_s x y z qx qy qz qw`` line per pose (z 0, quaternion about z) after a ``#``
-    header line (evo skips it), in the order given.
-    """
-    t = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
-    p = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
-    if p.shape[0] != t.shape[0]:
-        raise UsageError(f"{t.shape[0]} stamps for {p.shape[0]} poses")
-    if not np.isfinite(p).all():
-        raise UsageError("TUM poses must be finite")
-    half = 0.5 * p[:, 2]
-    lines = ["# timestamp tx ty tz qx qy qz qw"]
-    lines += [
-        f"{_stamp_s(s)} {x:.9f} {y:.9f} 0 0 0 {z:.12f} {w:.12f}"
-        for s, x, y, z, w in zip(
-            t.tolist(), p[:, 0].tolist(), p[:, 1].tolist(), np.sin(half).tolist(), np.cos(half).tolist(),
-            strict=True,
-        )
-    ]  # fmt: skip
-    return "\n".join(lines) + "\n"
-
-
 def _num(v: float, spec: str) -> str:
     return format(v, spec) if math.isfinite(v) else ""
 
@@ -270,20 +238,6 @@ def reason_kind(reason: str) -> str:
 
 
 # ------------------------------------------------------------------ the run
-
-
-def _json_safe(value: Any) -> Any:
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, Path):
-        return str(value)
-    if isinstance(value, np.generic):
-        return _json_safe(value.item())
-    return value
 
 
 def _pct(v: float) -> str:
@@ -359,6 +313,7 @@ def localize_recording(
     from tqdm import tqdm
 
     from mapkit.fileio import atomic_directory, check_writable
+    from mapkit.formats import json_safe, tum_text
     from mapkit.localize.calibrate import Calibration, CalibrationOptions
     from mapkit.localize.decide import DecisionRule
     from mapkit.localize.setup import prepare_localizer, surface_for
@@ -505,7 +460,7 @@ def localize_recording(
             "workers": loc_workers,
             "threads": workers,
         }
-        (tmp / SUMMARY_JSON).write_text(json.dumps(_json_safe(summary), indent=2) + "\n", encoding="utf-8")
+        (tmp / SUMMARY_JSON).write_text(json.dumps(json_safe(summary), indent=2) + "\n", encoding="utf-8")
     return LocalizeResult(out, files, summary, stamps, hyp, cal)
 
 
