@@ -46,12 +46,21 @@ echo
 echo "== 7. evaluate the model on the recording against its ground truth"
 "$root/$VENV/bin/evaluate" apartment_run.mcap --model apartment_model.pt --map apartment.yaml -o apartment_report --force --quiet
 
-if [ -f "$root/../shared/data/intel/intel_map.yaml" ]; then
+echo
+echo "== 8. localize the same drive with nothing but the map (mapkit localize: global search, no heading, no training)"
+"$mapkit" localize apartment_run.mcap --map apartment.yaml -o apartment_localized --force --quiet
+"$root/$VENV/bin/evaluate" apartment_run.mcap --map apartment.yaml --method correlative -o apartment_report_correlative --force --quiet
+
+intel="$root/../shared/data/intel"
+if [ -f "$intel/intel_map.yaml" ]; then
     echo
-    echo "== 8. clean the real Intel Research Lab map from ../shared/data (docs/evaluation.md trains and evaluates on it)"
-    "$mapkit" clean "$root/../shared/data/intel/intel_map.yaml" -o intel_clean.yaml --force
+    echo "== 9. the real Intel Research Lab from ../shared/data: clean its map, localize all 910 real scans, evaluate"
+    "$mapkit" clean "$intel/intel_map.yaml" -o intel_clean.yaml --force
+    "$mapkit" localize "$intel/intel.mcap" --map intel_clean.yaml -o intel_localized --force --quiet
+    "$root/$VENV/bin/evaluate" "$intel/intel.mcap" --map intel_clean.yaml --method correlative -o intel_report --force --quiet
 fi
 
 echo
-echo "demo done: everything is in $root/$out/; the evaluation report is $root/$out/apartment_report/index.html"
+echo "demo done: everything is in $root/$out/; the evaluation reports are $root/$out/apartment_report/index.html"
+echo "(the network) and $root/$out/apartment_report_correlative/index.html (the map alone; intel_report/ for the real lab)"
 echo "(also: *_before_after.png, apartment_ds/preview.png, apartment_model.curves.png, apartment_model.worst.png)"
