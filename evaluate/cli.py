@@ -12,6 +12,7 @@ from mapkit.cli.common import (
     Parser,
     given_or_recorded,
     help_formatter,
+    non_negative_float,
     non_negative_int,
     positive_int,
     run,
@@ -162,7 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument(
         "--max-dt",
-        type=float,
+        type=non_negative_float,
         default=0.05,
         metavar="S",
         help="largest time to a ground truth sample, seconds (default %(default)s)",
@@ -191,11 +192,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="where the model runs; auto: cuda when available, else cpu (default %(default)s)",
     )
     g2.add_argument(
-        "--batch-size", type=int, default=256, help="scans per inference call (default %(default)s)"
+        "--batch-size", type=positive_int, default=256, help="scans per inference call (default %(default)s)"
     )
     g2.add_argument(
         "--threads",
-        type=int,
+        type=positive_int,
         help="net: torch CPU threads for batched inference; correlative: worker processes at most, one "
         "per 100 scans (default: the idle cores)",
     )

@@ -272,3 +272,27 @@ def test_console_script_runs() -> None:
     assert out.stdout.startswith("mapkit ")
     bad = subprocess.run([str(exe), "clean", "/nonexistent/map.yaml"], capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["--max-dt", "-1"],
+        ["--max-dt", "nan"],
+        ["--batch-size", "0"],
+        ["--threads", "0"],
+        ["--calibration-scans", "0"],
+    ],
+    ids=lambda a: " ".join(a),
+)
+def test_evaluate_checks_its_numbers_like_every_command(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str]
+) -> None:
+    from mapkit.evaluate.cli import main as evaluate_main
+
+    try:
+        rc = evaluate_main(["run.mcap", *args, "-o", str(tmp_path / "rep")])
+    except SystemExit as exit_:
+        rc = int(exit_.code or 0)
+    one_line_error(capsys, rc, f"argument {args[0]}:", repr(args[1]))
+    assert not (tmp_path / "rep").exists()
