@@ -54,8 +54,27 @@ def _refiner() -> None:
         refine_lm(field, pts, np.array([[1.0, 1.0, 0.1], [0.9, 1.1, -0.1]]))
 
 
+def _localizer() -> None:
+    """The whole correlative localizer (search, refinement, scoring) on one scan of a small room."""
+    from mapkit.localize.pipeline import MapLocalizer
+    from mapkit.occupancy.occmap import FREE, OCCUPIED, OccupancyMap
+    from mapkit.scans.scanner import ScannerModel
+    from mapkit.scans.synth import ScanMaker
+
+    grid = np.full((60, 80), FREE, dtype=np.int8)
+    grid[[0, -1], :] = grid[:, [0, -1]] = OCCUPIED
+    grid[10:20, 15:18] = grid[40:44, 50:70] = OCCUPIED
+    m = OccupancyMap(grid=grid, resolution_m=0.05)
+    angles = tuple(np.linspace(-np.pi / 2, np.pi / 2, 90))
+    scanner = ScannerModel(name="warmup", angles_rad=angles, range_min_m=0.05, range_max_m=8.0)
+    pose = np.array([[1.2, 1.5, 0.4]])
+    maker = ScanMaker(m, scanner, threads=1)
+    scan = maker.scans_at(scanner.laser_poses(pose), np.random.default_rng(0), encode=False)
+    MapLocalizer(m, scanner).localize(scan)
+
+
 #: What ``warm_up`` compiles, by name: each entry calls its kernels through the public API.
-STAGES: dict[str, Callable[[], None]] = {"raycast": _raycaster, "refine": _refiner}
+STAGES: dict[str, Callable[[], None]] = {"raycast": _raycaster, "refine": _refiner, "localize": _localizer}
 
 
 def warm_up(*, verbose: bool = False) -> dict[str, float]:
