@@ -31,7 +31,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from mapkit.evaluate.metrics import EvaluationSummary, ScanResults, SuccessRate, reason_kind
+from mapkit.evaluate.metrics import EvaluationSummary, ScanResults, SuccessRate
+from mapkit.localize.decide import reason_kind
 from mapkit.occupancy.occmap import OccupancyMap
 from mapkit.scans.scanner import ScannerModel
 from mapkit.train.plots import (

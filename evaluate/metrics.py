@@ -38,7 +38,6 @@ Definitions
 from __future__ import annotations
 
 import math
-import re
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -49,6 +48,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from mapkit.errors import MapkitError
 from mapkit.geometry import wrap_angle
+from mapkit.localize.decide import reason_kind
 from mapkit.localize.interface import Hypotheses
 
 __all__ = [
@@ -75,7 +75,6 @@ __all__ = [
     "pose_success_mask",
     "position_errors_m",
     "precision_coverage_curve",
-    "reason_kind",
     "success_rates",
     "summarize",
 ]
@@ -533,9 +532,7 @@ class LocalizerDecisions:
         amb = np.zeros(n, dtype=bool)
         reasons = [""] * n
         score[idx] = hyp.scores[:, 0]
-        if hyp.poses.shape[1] > 1:
-            runner[idx] = hyp.poses[:, 1]
-            runner_score[idx] = hyp.scores[:, 1]
+        runner[idx], runner_score[idx] = hyp.runner_up()
         if hyp.covariance is not None:
             cov[idx] = hyp.covariance
         if hyp.confident is not None:
@@ -820,12 +817,6 @@ def _reason_counts(reasons: Sequence[str]) -> tuple[tuple[str, int], ...]:
     counts = Counter(r for r in reasons if r)
     return tuple(sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
 
-
-def reason_kind(reason: str) -> str:
-    """The kind of a not-localized reason, its figures left out, for counting:
-    ``"too few returns (12 < 20)"`` -> ``"too few returns"``,
-    ``"nothing matches: the best pose explains 20% of the beams"`` -> ``"nothing matches"``."""
-    return re.split(r" \(|:", reason, maxsplit=1)[0].strip()
 
 
 def summarize(results: ScanResults) -> EvaluationSummary:

@@ -21,10 +21,10 @@ from mapkit.evaluate.metrics import (
     pose_success_mask,
     position_errors_m,
     precision_coverage_curve,
-    reason_kind,
     success_rates,
     summarize,
 )
+from mapkit.localize.decide import reason_kind
 from mapkit.localize.interface import Hypotheses
 
 NAN = math.nan

@@ -199,7 +199,7 @@ def calibrate(
     d_yaw = np.abs(wrap_angle(est[:, 2] - poses[:, 2]))
     correct = np.asarray((d_xy <= opts.success_xy_m) & (d_yaw <= opts.success_yaw_rad))  # NaN -> False
     best = hyp.scores[:, 0]
-    runner = np.where(np.isfinite(hyp.scores[:, 1]), hyp.scores[:, 1], 0.0)
+    runner = np.nan_to_num(hyp.runner_up()[1], nan=0.0)
     gap = best - runner
     assert hyp.ambiguous is not None
     eligible = hyp.localized() & ~hyp.ambiguous

@@ -25,6 +25,7 @@ place. :class:`DecisionRule` holds the defaults, used until a calibration replac
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -34,7 +35,7 @@ from numpy.typing import NDArray
 from mapkit.errors import UsageError
 from mapkit.geometry import wrap_angle
 
-__all__ = ["Decision", "DecisionRule", "decide", "distinct"]
+__all__ = ["Decision", "DecisionRule", "decide", "distinct", "reason_kind"]
 
 
 @dataclass(frozen=True)
@@ -148,3 +149,11 @@ def decide(
     ambiguous = order.size > 1 and gap < rule.ambiguity_gap
     confident = (not ambiguous) and best >= rule.confident_score and gap >= rule.confident_gap
     return Decision(order, True, "", bool(ambiguous), bool(confident))
+
+
+def reason_kind(reason: str) -> str:
+    """The kind of a not-localized reason, its figures left out, for counting:
+    ``"too few returns (12 < 20)"`` -> ``"too few returns"``,
+    ``"nothing matches: the best pose explains 20% of the beams"`` -> ``"nothing matches"``
+    (``""`` stays ``""``)."""
+    return re.split(r" \(|:", reason, maxsplit=1)[0].strip()

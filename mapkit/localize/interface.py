@@ -79,6 +79,13 @@ class Hypotheses:
         """``(N, 3)`` the first (best) hypothesis of every scan (NaN where not localized)."""
         return np.asarray(self.poses[:, 0, :], dtype=np.float64)
 
+    def runner_up(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``(N, 3)`` poses and ``(N,)`` scores of the second hypothesis (NaN where there is none)."""
+        if self.poses.shape[1] < 2:
+            return np.full((self.n, 3), np.nan), np.full(self.n, np.nan)
+        poses = np.asarray(self.poses[:, 1, :], dtype=np.float64)
+        return poses, np.asarray(self.scores[:, 1], dtype=np.float64)
+
     def localized(self) -> NDArray[np.bool_]:
         """``(N,)`` whether the scan got a pose at all."""
         return np.asarray(np.all(np.isfinite(self.poses[:, 0, :]), axis=1))

@@ -165,8 +165,6 @@ class MapLocalizer:
         top_k: hypotheses kept per scan (distinct places, best first).
     """
 
-    heading_estimated = True
-
     def __init__(
         self,
         m: OccupancyMap,

@@ -46,6 +46,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from mapkit import __version__
 from mapkit.errors import MapkitError, UsageError
+from mapkit.localize.decide import reason_kind
 from mapkit.localize.interface import Hypotheses
 
 if TYPE_CHECKING:
@@ -66,7 +67,6 @@ __all__ = [
     "format_summary",
     "localize_recording",
     "poses_csv_text",
-    "reason_kind",
     "workers_for",
 ]
 
@@ -206,8 +206,7 @@ def poses_csv_text(stamps_ns: ArrayLike, hyp: Hypotheses) -> str:
         raise UsageError(f"{t.shape[0]} stamps for {hyp.n} scans")
     n = hyp.n
     best = hyp.best()
-    runner = hyp.poses[:, 1, :] if hyp.poses.shape[1] > 1 else np.full((n, 3), np.nan)
-    runner_score = hyp.scores[:, 1] if hyp.scores.shape[1] > 1 else np.full(n, np.nan)
+    runner, runner_score = hyp.runner_up()
     cov = hyp.covariance if hyp.covariance is not None else np.full((n, 3, 3), np.nan)
     confident = hyp.confident if hyp.confident is not None else np.zeros(n, dtype=bool)
     ambiguous = hyp.ambiguous if hyp.ambiguous is not None else np.zeros(n, dtype=bool)
@@ -230,11 +229,6 @@ def poses_csv_text(stamps_ns: ArrayLike, hyp: Hypotheses) -> str:
         w.writerow(row)
     return buf.getvalue()
 
-
-def reason_kind(reason: str) -> str:
-    """A reason without its numbers, for counting: ``"too few returns (12 < 20)"`` ->
-    ``"too few returns"``, ``"nothing matches: ..."`` -> ``"nothing matches"``."""
-    return reason.split(" (")[0].split(":")[0].strip() or "not localized"
 
 
 # ------------------------------------------------------------------ the run
@@ -392,7 +386,7 @@ def localize_recording(
     assert hyp.confident is not None and hyp.ambiguous is not None and hyp.covariance is not None
     reasons: dict[str, int] = {}
     for i in np.flatnonzero(~localized).tolist():
-        kind = reason_kind(hyp.reason(i))
+        kind = reason_kind(hyp.reason(i)) or "not localized"
         reasons[kind] = reasons.get(kind, 0) + 1
     loc_idx = np.flatnonzero(localized)
     loc_idx = loc_idx[np.argsort(stamps[loc_idx], kind="stable")]  # time order
