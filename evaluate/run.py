@@ -61,6 +61,7 @@ from numpy.typing import NDArray
 from mapkit.errors import MapkitError, UsageError
 from mapkit.geometry import se2_compose, se2_inverse, wrap_angle
 from mapkit.localize.interface import Localizer
+from mapkit.localize.pipeline import workers_for
 from mapkit.occupancy.occmap import OccupancyMap, load_map
 from mapkit.scans.scanner import ScannerModel
 
@@ -84,9 +85,6 @@ LATENCY_SCANS = 500
 #: The same for the correlative method (20-40 ms a scan on the Intel lab): this many, spread
 #: evenly over the recording.
 CORRELATIVE_LATENCY_SCANS = 150
-#: Scans per worker process of the correlative method (fewer scans: fewer workers, since
-#: starting one costs about a second).
-SCANS_PER_WORKER = 100
 #: The methods: the trained pose network, and global correlative matching in the map.
 METHODS = ("net", "correlative")
 
@@ -179,10 +177,6 @@ def resolve_method(method: str, model: object) -> str:
         raise UsageError("--model is for --method net; the correlative method needs only --map")
     return method
 
-
-def _workers_for(n_scans: int, threads: int) -> int:
-    """Worker processes for ``n_scans`` scans: at most ``threads``, one per :data:`SCANS_PER_WORKER`."""
-    return max(1, min(threads, -(-n_scans // SCANS_PER_WORKER)))
 
 
 def _same_beams(a: ScannerModel, b: ScannerModel) -> bool:
@@ -497,7 +491,7 @@ def _localize_correlative(
             surface=surface,
             calibration=opts.calibration,
             calibration_options=cal_opts,
-            workers=_workers_for(n_cal, threads),
+            workers=threads,
             progress=_advance(bar),
         )
     source = f"loaded from {opts.calibration}" if opts.calibration is not None else "calibrated now"
@@ -512,7 +506,7 @@ def _localize_correlative(
             f"warning: the calibration did not reach {100 * cal.target_precision:.1f} % precision on "
             "the synthetic scans; the strictest rule was taken (confident flags are few)"
         )
-    workers = _workers_for(rows.size, threads)
+    workers = workers_for(rows.size, threads)
     r = np.asarray(ranges[rows], dtype=np.float64)
     t0 = time.perf_counter()
     with tqdm(total=rows.size, unit="scan", desc="localize", disable=not progress, leave=False) as bar:

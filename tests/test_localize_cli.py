@@ -23,11 +23,11 @@ from mapkit.cli.localize import default_output
 from mapkit.errors import OutputExistsError, UsageError
 from mapkit.geometry import Pose2D, wrap_angle
 from mapkit.localize.calibrate import Calibration
+from mapkit.localize.pipeline import workers_for
 from mapkit.localize.run import (
     POSES_CSV_COLUMNS,
     LocalizeOptions,
     localize_recording,
-    workers_for,
 )
 from mapkit.occupancy.generate import generate_apartment
 from mapkit.occupancy.occmap import OCCUPIED, OccupancyMap, save_map
@@ -270,17 +270,17 @@ def test_limit_and_parallel_workers(
     lines = (out / "poses.csv").read_text().splitlines()
     assert (tmp_path / "five" / "poses.csv").read_text().splitlines() == lines[:6]
     # several workers (spawned processes): the same answers as one process, in the same order
-    import mapkit.localize.run as run_module
+    import mapkit.localize.pipeline as pipeline_module
 
-    saved = run_module.SCANS_PER_WORKER
-    run_module.SCANS_PER_WORKER = 10  # 24 scans -> 2 workers without a long recording
+    saved = pipeline_module.SCANS_PER_WORKER
+    pipeline_module.SCANS_PER_WORKER = 10  # 24 scans -> 2 workers without a long recording
     try:
         opts = LocalizeOptions(calibration=cal, threads=2)
         res = localize_recording(
             Path(str(world["bag"])), Path(str(world["map_yaml"])), tmp_path / "two", options=opts
         )
     finally:
-        run_module.SCANS_PER_WORKER = saved
+        pipeline_module.SCANS_PER_WORKER = saved
     assert res.summary["timings"]["workers"] == 2
     assert (tmp_path / "two" / "poses.csv").read_text() == (out / "poses.csv").read_text()
 

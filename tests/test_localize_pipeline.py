@@ -85,7 +85,12 @@ def test_a_scan_with_too_few_returns_is_not_localized_with_its_reason(apartment:
     assert np.all(np.isnan(hyp.poses[0]))
 
 
-def test_parallel_workers_give_the_same_answers(apartment: MapLocalizer) -> None:
+def test_parallel_workers_give_the_same_answers(
+    apartment: MapLocalizer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import mapkit.localize.pipeline as pipeline_module
+
+    monkeypatch.setattr(pipeline_module, "SCANS_PER_WORKER", 10)  # 40 scans -> 2 spawned workers
     _, scans = _scans(apartment.map, 40, seed=4)
     a = apartment.localize(scans)
     b = apartment.localize_parallel(scans, workers=2)

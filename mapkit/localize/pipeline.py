@@ -49,7 +49,24 @@ from mapkit.scans.scanner import ScannerModel
 if TYPE_CHECKING:
     from mapkit.localize.correlative import SearchParams
 
-__all__ = ["CorrelativeProposer", "LocalizerOptions", "MapLocalizer", "Proposer", "ScanFix"]
+__all__ = [
+    "SCANS_PER_WORKER",
+    "CorrelativeProposer",
+    "LocalizerOptions",
+    "MapLocalizer",
+    "Proposer",
+    "ScanFix",
+    "workers_for",
+]
+
+#: A spawned worker costs about a second to start (it rebuilds the localizer's tables), so
+#: :meth:`MapLocalizer.localize_parallel` uses at most one worker per this many scans.
+SCANS_PER_WORKER = 100
+
+
+def workers_for(n_scans: int, workers: int) -> int:
+    """Worker processes for ``n_scans`` scans: at most ``workers``, one per :data:`SCANS_PER_WORKER`."""
+    return max(1, min(workers, -(-n_scans // SCANS_PER_WORKER)))
 
 
 class Proposer(Protocol):
@@ -241,9 +258,11 @@ class MapLocalizer:
         workers: int = 1,
         progress: Callable[[int], None] | None = None,
     ) -> Hypotheses:
-        """:meth:`localize` over ``workers`` forked processes; ``progress(n_done)`` after each chunk."""
+        """:meth:`localize` over at most ``workers`` spawned processes (:func:`workers_for`);
+        ``progress(n_done)`` after each chunk."""
         r, yaw = self._check(ranges_m, yaw_rad)
         n = r.shape[0]
+        workers = workers_for(n, workers)
         chunk = 16
         starts = list(range(0, n, chunk))
         fixes: list[ScanFix] = []

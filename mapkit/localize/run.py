@@ -48,6 +48,7 @@ from mapkit import __version__
 from mapkit.errors import MapkitError, UsageError
 from mapkit.localize.decide import reason_kind
 from mapkit.localize.interface import Hypotheses
+from mapkit.localize.pipeline import workers_for
 
 if TYPE_CHECKING:
     from mapkit.localize.calibrate import Calibration
@@ -60,14 +61,12 @@ __all__ = [
     "POSES_CSV",
     "POSES_CSV_COLUMNS",
     "POSES_TUM",
-    "SCANS_PER_WORKER",
     "SUMMARY_JSON",
     "LocalizeOptions",
     "LocalizeResult",
     "format_summary",
     "localize_recording",
     "poses_csv_text",
-    "workers_for",
 ]
 
 POSES_CSV = "poses.csv"
@@ -106,14 +105,6 @@ NET_REFUSAL = (
 
 _SURFACES = ("auto", "centre", "boundary")
 
-#: A worker process costs about a second to start (it rebuilds the localizer's tables), so
-#: a run uses at most one worker per this many scans (calibration and localization apart).
-SCANS_PER_WORKER = 100
-
-
-def workers_for(n_scans: int, workers: int) -> int:
-    """Worker processes for ``n_scans`` scans: at most ``workers``, one per :data:`SCANS_PER_WORKER`."""
-    return max(1, min(workers, -(-n_scans // SCANS_PER_WORKER)))
 
 
 @dataclass(frozen=True)
@@ -370,7 +361,7 @@ def localize_recording(
     ) as bar:  # fmt: skip
         loc, cal = prepare_localizer(
             m, scanner, surface=surface, calibration=opts.calibration, calibration_options=cal_opts,
-            workers=workers_for(cal_opts.n_scans if cal_opts else 0, workers),
+            workers=workers,
             progress=_advance(bar),
         )  # fmt: skip
     source = f"loaded from {opts.calibration}" if opts.calibration is not None else "calibrated now"
