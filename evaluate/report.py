@@ -65,6 +65,7 @@ from mapkit.evaluate.metrics import (
 )
 from mapkit.fileio import atomic_directory, sha256_file
 from mapkit.formats import json_safe, tum_text
+from mapkit.localize.run import COVARIANCE_ENTRIES, DECISION_COLUMNS
 from mapkit.occupancy.occmap import OccupancyMap
 from mapkit.scans.scanner import ScannerModel
 
@@ -98,24 +99,10 @@ CSV_COLUMNS: tuple[str, ...] = (
     "est_yaw_rad",
     "error_m",
     "heading_error_deg",
-    "score",
-    "confident",
-    "ambiguous",
-    "runner_up_x_m",
-    "runner_up_y_m",
-    "runner_up_yaw_rad",
-    "runner_up_score",
-    "cov_xx",
-    "cov_xy",
-    "cov_xyaw",
-    "cov_yy",
-    "cov_yyaw",
-    "cov_yawyaw",
+    *DECISION_COLUMNS,
     "not_localized_reason",
     "skip_reason",
 )
-#: The covariance entries of errors.csv: (row, column) of the (3, 3) matrix, in CSV_COLUMNS order.
-_COV_ENTRIES = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
 # =========================================================================== inputs and result
@@ -234,7 +221,7 @@ def errors_csv_text(results: ScanResults) -> str:
         _fmt_col(runner[:, 1], ".6f"),
         _fmt_col(runner[:, 2], ".6f"),
         _fmt_col(runner_score, ".4f"),
-        *(_fmt_col(cov[:, a, b], ".6e") for a, b in _COV_ENTRIES),
+        *(_fmt_col(cov[:, a, b], ".6e") for a, b in COVARIANCE_ENTRIES),
         [_csv_field(r) for r in results.not_localized_reasons],
         [_csv_field(r) for r in results.skip_reasons],
     ]

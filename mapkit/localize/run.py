@@ -56,6 +56,8 @@ if TYPE_CHECKING:
 
 __all__ = [
     "CALIBRATION_JSON",
+    "COVARIANCE_ENTRIES",
+    "DECISION_COLUMNS",
     "INITIALPOSE_MCAP",
     "NET_REFUSAL",
     "POSES_CSV",
@@ -76,12 +78,10 @@ CALIBRATION_JSON = "calibration.json"
 SUMMARY_JSON = "summary.json"
 _SUMMARY_FORMAT = "mapkit-localize-summary/1"
 
-#: Columns of poses.csv, in order.
-POSES_CSV_COLUMNS: tuple[str, ...] = (
-    "stamp_ns",
-    "x_m",
-    "y_m",
-    "yaw_rad",
+#: The covariance entries written to CSV: (row, column) of the (3, 3) matrix, in column order.
+COVARIANCE_ENTRIES = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+#: What a scan's decision adds to a CSV row (poses.csv here, errors.csv of ``evaluate``).
+DECISION_COLUMNS: tuple[str, ...] = (
     "score",
     "confident",
     "ambiguous",
@@ -95,8 +95,9 @@ POSES_CSV_COLUMNS: tuple[str, ...] = (
     "cov_yy",
     "cov_yyaw",
     "cov_yawyaw",
-    "reason",
 )
+#: Columns of poses.csv, in order.
+POSES_CSV_COLUMNS: tuple[str, ...] = ("stamp_ns", "x_m", "y_m", "yaw_rad", *DECISION_COLUMNS, "reason")
 
 #: Why ``method="net"`` is refused.
 NET_REFUSAL = (
@@ -205,7 +206,6 @@ def poses_csv_text(stamps_ns: ArrayLike, hyp: Hypotheses) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(POSES_CSV_COLUMNS)
-    cov_at = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
     for i in range(n):
         ok = bool(localized[i])
         row = [str(int(t[i]))]
@@ -215,7 +215,7 @@ def poses_csv_text(stamps_ns: ArrayLike, hyp: Hypotheses) -> str:
         has_runner = ok and bool(np.isfinite(runner[i]).all())
         row += [_num(float(v), ".6f") for v in runner[i]] if has_runner else ["", "", ""]
         row.append(_num(float(runner_score[i]), ".6f") if has_runner else "")
-        row += [_num(float(cov[i][a, b]), ".6e") if ok else "" for a, b in cov_at]
+        row += [_num(float(cov[i][a, b]), ".6e") if ok else "" for a, b in COVARIANCE_ENTRIES]
         row.append("" if ok else (hyp.reason(i) or "not localized"))
         w.writerow(row)
     return buf.getvalue()
