@@ -60,12 +60,15 @@ def _room(res: float = RES) -> tuple[OccupancyMap, NDArray[np.int8]]:
 def test_salt_single_cells_in_free_space_become_free() -> None:
     m, g = _room()
     g[40, 40] = UNKNOWN
-    g[40, 60] = OCCUPIED
+    g[40, 60] = OCCUPIED  # a one-cell obstacle (a leg): kept by default
     g[60, 40:42] = UNKNOWN  # two cells: not salt, but a hole
     out, rep = remove_noise(m.with_grid(g), speck_area_m2=0.0, hole_area_m2=0.0)
-    assert out.grid[40, 40] == FREE and out.grid[40, 60] == FREE
+    assert out.grid[40, 40] == FREE and out.grid[40, 60] == OCCUPIED
     assert (out.grid[60, 40:42] == UNKNOWN).all()
-    assert rep.name == "denoise" and rep.details["salt_px"] == 2 and rep.pixels_changed == 2
+    assert rep.name == "denoise" and rep.details["salt_px"] == 1 and rep.pixels_changed == 1
+    out, rep = remove_noise(m.with_grid(g), speck_area_m2=0.0, hole_area_m2=0.0, keep_free_specks=False)
+    assert out.grid[40, 40] == FREE and out.grid[40, 60] == FREE
+    assert rep.details["salt_px"] == 2 and rep.pixels_changed == 2
 
 
 def test_salt_can_be_switched_off() -> None:
@@ -75,13 +78,24 @@ def test_salt_can_be_switched_off() -> None:
     assert out.grid[40, 40] == UNKNOWN and rep.pixels_changed == 0
 
 
+def test_specks_in_free_space_are_obstacles_and_stay_by_default() -> None:
+    m, g = _room()
+    g[50:52, 50:52] = OCCUPIED  # 0.01 m² speck in free space: a leg
+    g[70, 70] = OCCUPIED  # one cell: a thin pole
+    g[5:7, 5:7] = OCCUPIED  # outside the room, in unknown space: noise
+    out, rep = remove_noise(m.with_grid(g), hole_area_m2=0.0)
+    assert (out.grid[50:52, 50:52] == OCCUPIED).all() and out.grid[70, 70] == OCCUPIED
+    assert (out.grid[5:7, 5:7] == UNKNOWN).all()
+    assert rep.details["specks"] == 1 and rep.details["speck_px"] == 4 and rep.details["salt_px"] == 0
+
+
 def test_specks_are_removed_but_walls_and_dotted_walls_stay() -> None:
     m, g = _room()
     g[50:52, 50:52] = OCCUPIED  # 0.01 m² speck in free space
     g[80:83, 50:53] = OCCUPIED  # 0.0225 m²: larger than the default 0.02 m²
     g[50:52, 8:10] = OCCUPIED  # small blob one cell from the west wall: part of the wall
     g[30, 100:200:2] = OCCUPIED  # a dotted wall: one-cell dots, one-cell gaps
-    out, rep = remove_noise(m.with_grid(g), hole_area_m2=0.0, salt=False)
+    out, rep = remove_noise(m.with_grid(g), hole_area_m2=0.0, salt=False, keep_free_specks=False)
     assert (out.grid[50:52, 50:52] == FREE).all()
     assert (out.grid[80:83, 50:53] == OCCUPIED).all()
     assert (out.grid[50:52, 8:10] == OCCUPIED).all()
@@ -109,7 +123,9 @@ def test_speck_area_is_in_square_metres_at_any_resolution() -> None:
         k = round(0.1 / res)  # a 0.1 x 0.1 m blob = 0.01 m²
         g[40 : 40 + k, 40 : 40 + k] = OCCUPIED
         g[90 : 90 + 2 * k, 40 : 40 + 2 * k] = OCCUPIED  # 0.04 m²
-        out, _ = remove_noise(m.with_grid(g), speck_area_m2=0.02, hole_area_m2=0.0, salt=False)
+        out, _ = remove_noise(
+            m.with_grid(g), speck_area_m2=0.02, hole_area_m2=0.0, salt=False, keep_free_specks=False
+        )
         assert (out.grid[40 : 40 + k, 40 : 40 + k] == FREE).all(), res
         assert (out.grid[90 : 90 + 2 * k, 40 : 40 + 2 * k] == OCCUPIED).all(), res
 
@@ -372,3 +388,16 @@ def test_real_willow_without_walls_keeps_its_free_space() -> None:
     out, rep = remove_leaks(m)
     assert rep.details["wall_evidence"] < 0.1 and rep.details["fans"] == 0
     assert out.free_mask.sum() > 0.9 * m.free_mask.sum()
+
+
+def test_real_intel_keeps_the_legs_it_sees_from_free_space() -> None:
+    """The Intel lab's chair and table legs are one-to-four-cell specks in free space; the
+    localizer needs them, so the default keeps every one, and only the opt-out removes them."""
+    m = _real("intel", "intel_map.yaml")
+    kept, rep = remove_noise(m)
+    removed, rep_off = remove_noise(m, keep_free_specks=False)
+    legs = m.occupied_mask & removed.free_mask  # what the old rule turned into free space
+    n_legs, _ = cv2.connectedComponents(legs.astype(np.uint8), connectivity=8)
+    assert n_legs - 1 > 100  # 141 legs and poles
+    assert kept.occupied_mask[legs].all()
+    assert rep_off.details["speck_px"] + rep_off.details["salt_px"] > rep.details["speck_px"] + rep.details["salt_px"]

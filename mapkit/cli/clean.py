@@ -30,6 +30,7 @@ def _cmd_clean(args: argparse.Namespace) -> int:
         thresholds=_parse_thresholds(args.thresholds),
         denoise=not args.no_denoise,
         speck_area_m2=args.speck_area,
+        keep_free_specks=not args.remove_free_specks,
         hole_area_m2=args.hole_area,
         close_segments_m=tuple(segments),
         deskew=not args.no_deskew,
@@ -138,7 +139,14 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         type=non_negative_float,
         default=d.speck_area_m2,
         metavar="M2",
-        help="occupied specks smaller than this are removed (m², default %(default)s)",
+        help="occupied specks smaller than this in unknown space are removed (m², default %(default)s)",
+    )
+    g.add_argument(
+        "--remove-free-specks",
+        action="store_true",
+        help="also remove specks and single occupied cells surrounded by free space (by default "
+        "they are kept: a mapper leaves them where the scanner kept hitting something, a chair "
+        "leg or a pole, which localization needs)",
     )
     g.add_argument(
         "--hole-area",

@@ -72,7 +72,8 @@ class CleanOptions:
 
     thresholds: str | tuple[float, float] = "auto"  # "auto", "yaml" or (occupied_thresh, free_thresh)
     denoise: bool = True
-    speck_area_m2: float = 0.02  # occupied specks smaller than this in free space are removed
+    speck_area_m2: float = 0.02  # occupied specks smaller than this are removed (see keep_free_specks)
+    keep_free_specks: bool = True  # specks surrounded by free space are obstacles (legs, poles): kept
     hole_area_m2: float = 0.1  # unknown holes in free space / free islands in unknown smaller than this
     close_segments_m: tuple[Segment, ...] = ()  # x1, y1, x2, y2 in the source map frame
     deskew: bool = True
@@ -170,7 +171,12 @@ def clean_map(source: OccupancyMap, options: CleanOptions | None = None) -> Clea
     as_read = m
     doors: list[Door] = []
     if opts.denoise:
-        m, rep = remove_noise(m, speck_area_m2=opts.speck_area_m2, hole_area_m2=opts.hole_area_m2)
+        m, rep = remove_noise(
+            m,
+            speck_area_m2=opts.speck_area_m2,
+            hole_area_m2=opts.hole_area_m2,
+            keep_free_specks=opts.keep_free_specks,
+        )
         steps.append(rep)
     if opts.close_segments_m:
         m, rep, closed = close_segments(m, opts.close_segments_m)

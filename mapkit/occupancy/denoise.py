@@ -157,18 +157,29 @@ def _classes(free: BoolMask, occ: BoolMask) -> NDArray[np.int8]:
 
 
 def remove_noise(
-    m: OccupancyMap, *, speck_area_m2: float = 0.02, hole_area_m2: float = 0.1, salt: bool = True
+    m: OccupancyMap,
+    *,
+    speck_area_m2: float = 0.02,
+    hole_area_m2: float = 0.1,
+    salt: bool = True,
+    keep_free_specks: bool = True,
 ) -> tuple[OccupancyMap, StepReport]:
     """Remove speckle from a trinary map.
 
     Four kinds of noise, removed in this order:
 
-    * ``salt``: a single unknown or occupied cell whose 8 neighbours are all free becomes
-      free (only with ``salt=True``).
+    * ``salt``: a single unknown cell whose 8 neighbours are all free becomes free (only with
+      ``salt=True``); so does a single occupied cell there, but only with
+      ``keep_free_specks=False``.
     * ``specks``: clusters of occupied cells whose total area is below ``speck_area_m2``
       and that lie more than about 0.1 m from any other occupied cell (so the dots of a
-      dotted wall are not specks). A speck surrounded mostly by free space becomes free; one
-      surrounded mostly by unknown space becomes unknown.
+      dotted wall are not specks). A speck surrounded mostly by unknown space becomes
+      unknown. A speck surrounded mostly by free space is, in a map made by a mapper that
+      clears cells its rays pass through, something the scanner kept hitting from free
+      space: a chair or table leg, a pole, a bin. Localization needs those (the Intel lab
+      has 141 of them; removing them cost 2 % of its scans), so by default
+      (``keep_free_specks=True``) they stay; with ``False`` they become free, for maps where
+      moving people or objects left residue in free space.
     * ``holes``: 8-connected unknown blobs smaller than ``hole_area_m2``, not touching the
       image edge, whose neighbours are free (at least half) or occupied, become free. Blobs
       enclosed by occupied cells only (the inside of a pillar) stay unknown.
@@ -180,6 +191,8 @@ def remove_noise(
         speck_area_m2: largest area of an occupied cluster that is removed (m²).
         hole_area_m2: largest area of an unknown hole or free island that is removed (m²).
         salt: also remove single-cell salt.
+        keep_free_specks: keep occupied specks and single occupied cells in free space
+            (obstacles); ``False`` turns them into free space.
 
     Returns:
         ``(new_map, report)``; ``report.name == "denoise"``, ``report.details`` holds the
@@ -205,6 +218,8 @@ def remove_noise(
             1:-1, 1:-1
         ]
         lone = ~free & (n_free_nb == 8)
+        if keep_free_specks:
+            lone &= grid == UNKNOWN
         n_salt = int(lone.sum())
         grid[lone] = FREE
     details["salt_px"] = n_salt
@@ -225,9 +240,12 @@ def remove_noise(
             # what surrounds each speck: free or unknown (8-neighbours outside the cluster)
             cls = _classes(grid == FREE, occ)
             ring = _ring_counts(np.where(speck, cluster, 0).astype(np.int32), n, cls, 4, eight=True)
-            to_free = ring[:, _C_FREE] >= ring[:, _C_UNK]
+            in_free = ring[:, _C_FREE] >= ring[:, _C_UNK]
+            if keep_free_specks:
+                small &= ~in_free
+                speck = small[cluster] & occ
             ids = cluster[speck]
-            grid[speck] = np.where(to_free[ids], FREE, UNKNOWN).astype(np.int8)
+            grid[speck] = np.where(in_free[ids], FREE, UNKNOWN).astype(np.int8)
             n_specks = int(np.count_nonzero(small & (size > 0)))
             n_speck_px = int(speck.sum())
     details["specks"] = n_specks
