@@ -24,6 +24,7 @@ EXAMPLES = """examples:
   evaluate run.mcap                                        # the model in mapkit.yaml, its map; report/ here
   evaluate intel.mcap --model intel.pt --map intel_clean.yaml -o report/intel
   evaluate intel.mcap --map intel_clean.yaml -o report/corr   # correlative: no model, heading unknown
+  evaluate intel.mcap --map intel_clean.yaml --model intel_full.pt --method net,correlative,hybrid -o report/all
   evaluate sim.mcap --map apt.yaml --calibration-scans 100 -o report/sim
   evaluate intel.mcap --map intel_clean.yaml --calibration out/intel/calibration.json -o report/again
   evaluate robot_bag/ --scan-topic /scan_front --gt-topic /amcl_pose --max-dt 0.1 -o report/amcl
@@ -50,24 +51,49 @@ def pick_method(method: str | None, model: Path | None, map_path: Path | None) -
     return "net" if model is not None or map_path is None else "correlative"
 
 
+def _methods(text: str | None, model: Path | None, map_path: Path | None) -> list[str]:
+    """``--method`` as a list: one method, or several separated by commas (compared in one report)."""
+    from mapkit.evaluate.run import METHODS
+
+    if text is None:
+        return [pick_method(None, model, map_path)]
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    bad = [n for n in names if n not in METHODS]
+    if not names or bad:
+        raise UsageError(f"--method: {', '.join(bad) or repr(text)} is not one of {', '.join(METHODS)}")
+    if len(set(names)) != len(names):
+        raise UsageError(f"--method names a method twice: {text}")
+    return names
+
+
 def _cmd(args: argparse.Namespace) -> int:
     from mapkit.evaluate.report import format_summary
-    from mapkit.evaluate.run import EvaluateOptions, evaluate_recording
+    from mapkit.evaluate.run import EvaluateOptions, evaluate_recording, is_proposer
 
-    method = pick_method(args.method, args.model, args.map)
+    methods = _methods(args.method, args.model, args.map)
     model: Path | None = None
     map_path: Path | None = args.map
-    if method == "net":
-        given = [flag for attr, flag in _CORRELATIVE_ONLY if getattr(args, attr) is not None]
-        if given:
-            raise UsageError(f"{', '.join(given)}: only for --method correlative")
+    needs_model = [m for m in methods if m in ("net", "hybrid")]
+    if needs_model:
         model = given_or_recorded(
-            args.model, ("model",), "model", "--method net needs one: evaluate BAG --model model.pt"
+            args.model,
+            ("model",),
+            "model",
+            f"--method {needs_model[0]} needs one: evaluate BAG --model model.pt",
         )
+        if not is_proposer(model):  # the paper's known-heading network: nothing of the shared stages
+            given = [flag for attr, flag in _CORRELATIVE_ONLY if getattr(args, attr) is not None]
+            if given:
+                raise UsageError(f"{', '.join(given)}: not for a known-heading model")
+            if len(methods) > 1 or methods != ["net"]:
+                raise UsageError(
+                    f"{model}: a known-heading model runs alone (--method net); train a full-pose model "
+                    "to compare or combine it with the correlative method"
+                )
         # map_path None: the map the model was trained on (recorded in the checkpoint)
-    else:
-        if args.model is not None:
-            raise UsageError("--model is for --method net; the correlative method needs only --map")
+    elif args.model is not None:
+        raise UsageError("--model is for --method net or hybrid; the correlative method needs only --map")
+    if "correlative" in methods or (map_path is None and len(methods) > 1):
         map_path = given_or_recorded(
             args.map, ("clean_map",), "map", "--method correlative needs one: evaluate BAG --map map.yaml"
         )
@@ -75,41 +101,54 @@ def _cmd(args: argparse.Namespace) -> int:
         raise UsageError(f"--batch-size must be >= 1, got {args.batch_size}")
     if args.threads is not None and args.threads < 1:
         raise UsageError(f"--threads must be >= 1, got {args.threads}")
-    opts = EvaluateOptions(
-        method=method,
-        scan_topic=args.scan_topic,
-        gt_topic=args.gt_topic,
-        gt_frame=args.gt_frame,
-        base_frame=args.base_frame,
-        max_dt_s=args.max_dt,
-        heading=args.heading,
-        gt_in=args.gt_in,
-        device=args.device,
-        batch_size=args.batch_size,
-        threads=args.threads,
-        check_map=not args.ignore_map_mismatch,
-        surface=args.surface or "auto",
-        calibration=args.calibration,
-        calibration_scans=args.calibration_scans or 400,
-        seed=args.seed,
-    )
+
+    def options(method: str) -> EvaluateOptions:
+        return EvaluateOptions(
+            method=method,
+            scan_topic=args.scan_topic,
+            gt_topic=args.gt_topic,
+            gt_frame=args.gt_frame,
+            base_frame=args.base_frame,
+            max_dt_s=args.max_dt,
+            heading=args.heading,
+            gt_in=args.gt_in,
+            device=args.device,
+            batch_size=args.batch_size,
+            threads=args.threads,
+            check_map=not args.ignore_map_mismatch,
+            surface=args.surface or "auto",
+            calibration=args.calibration,
+            calibration_scans=args.calibration_scans or 400,
+            seed=args.seed,
+        )
 
     def warn(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
     say(f"bag     {args.bag}" + (f"\nmodel   {model}" if model is not None else ""))
-    rep = evaluate_recording(
-        args.bag,
-        model,
-        args.output,
-        map_path=map_path,
-        options=opts,
-        force=args.force,
-        progress=not args.quiet,
-        warn=warn,
-        info=say,
-    )
-    say(format_summary(rep.summary, report_dir=rep.out_dir))
+    if len(methods) == 1:
+        rep = evaluate_recording(
+            args.bag,
+            model,
+            args.output,
+            map_path=map_path,
+            options=options(methods[0]),
+            force=args.force,
+            progress=not args.quiet,
+            warn=warn,
+            info=say,
+        )
+        say(format_summary(rep.summary, report_dir=rep.out_dir))
+        return 0
+    from mapkit.evaluate.compare import compare_methods
+
+    if args.calibration is not None:
+        raise UsageError("--calibration belongs to one method; compare methods with calibrations made now")
+    cmp = compare_methods(
+        args.bag, model, args.output, methods, map_path=map_path, options=options,
+        force=args.force, progress=not args.quiet, warn=warn, info=say,
+    )  # fmt: skip
+    say(cmp.text)
     return 0
 
 
@@ -171,10 +210,13 @@ def build_parser() -> argparse.ArgumentParser:
     g2 = p.add_argument_group("localizing")
     g2.add_argument(
         "--method",
-        choices=["net", "correlative"],
-        help="net: the pose network from mapkit train (needs --model or one in mapkit.yaml); correlative: "
-        "global correlative matching in the map, nothing trained (default: net when --model is given or "
-        "neither --model nor --map is, correlative when --map is given without --model)",
+        metavar="METHOD[,METHOD...]",
+        help="net: the network from mapkit train (needs --model or one in mapkit.yaml; a full-pose model's "
+        "proposals are refined, scored and decided like the correlative ones); correlative: global "
+        "correlative matching in the map, nothing trained; hybrid: the full-pose network, and the "
+        "correlative search for the scans it leaves unconfident. Several, comma-separated "
+        "(net,correlative): each on the same scans, one report comparing them (default: net when "
+        "--model is given or neither --model nor --map is, correlative when --map is given without --model)",
     )
     g2.add_argument(
         "--heading",

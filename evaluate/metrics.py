@@ -471,6 +471,9 @@ class LocalizerDecisions:
         reasons: ``N`` strings: why the localizer gave no pose (``""`` where it gave one or
             did not run).
         calibration: the calibration's own figures, when the rule was calibrated.
+        gt_score: optional ``(N,)`` score of the *ground-truth* pose under the same beam model
+            (NaN where there is none): a miss whose ground truth explains the scan clearly
+            worse than the estimate points at the ground truth, not the localizer.
     """
 
     score: FloatArray
@@ -481,6 +484,7 @@ class LocalizerDecisions:
     ambiguous: NDArray[np.bool_]
     reasons: tuple[str, ...]
     calibration: CalibrationFigures | None = None
+    gt_score: FloatArray | None = None
 
     def __post_init__(self) -> None:
         score = np.asarray(self.score, dtype=np.float64).reshape(-1)
@@ -499,8 +503,12 @@ class LocalizerDecisions:
         if len(reasons) != n:
             raise ValueError(f"reasons has {len(reasons)} entries for {n} scans")
         object.__setattr__(self, "score", _frozen(score))
+        if self.gt_score is not None and np.shape(self.gt_score) != (n,):
+            raise ValueError(f"gt_score must be {(n,)}, got {np.shape(self.gt_score)}")
         for name in ("runner_up_poses", "runner_up_score", "covariance"):
             object.__setattr__(self, name, _frozen(np.asarray(getattr(self, name), dtype=np.float64)))
+        if self.gt_score is not None:
+            object.__setattr__(self, "gt_score", _frozen(np.asarray(self.gt_score, dtype=np.float64)))
         for name in ("confident", "ambiguous"):
             object.__setattr__(self, name, _frozen(np.asarray(getattr(self, name), dtype=bool)))
         object.__setattr__(self, "reasons", reasons)
@@ -517,9 +525,11 @@ class LocalizerDecisions:
         n_scans: int,
         *,
         calibration: CalibrationFigures | None = None,
+        gt_score: ArrayLike | None = None,
     ) -> LocalizerDecisions:
         """Scatter :class:`~mapkit.localize.interface.Hypotheses` of the scans ``rows`` (``(M,)``
-        indices, one per hypothesis row) into ``n_scans`` rows."""
+        indices, one per hypothesis row) into ``n_scans`` rows; ``gt_score`` (``(M,)``, the
+        ground-truth poses' scores) likewise."""
         idx = np.asarray(rows, dtype=np.intp).reshape(-1)
         if idx.shape[0] != hyp.n:
             raise ValueError(f"{idx.shape[0]} rows for {hyp.n} scans of hypotheses")
@@ -541,7 +551,11 @@ class LocalizerDecisions:
             amb[idx] = hyp.ambiguous
         for k, i in enumerate(idx.tolist()):
             reasons[i] = hyp.reason(k)
-        return cls(score, runner, runner_score, cov, conf, amb, tuple(reasons), calibration)
+        gts = None
+        if gt_score is not None:
+            gts = np.full(n, np.nan)
+            gts[idx] = np.asarray(gt_score, dtype=np.float64).reshape(-1)
+        return cls(score, runner, runner_score, cov, conf, amb, tuple(reasons), calibration, gts)
 
 
 @dataclass(frozen=True, eq=False)
@@ -731,6 +745,11 @@ class ScanCounts:
         }
 
 
+#: A miss "points at the ground truth" when the ground-truth pose scores this much lower than
+#: the estimate (scores in [0, 1], :class:`mapkit.localize.score.ScanScorer`).
+GT_WORSE_BY = 0.1
+
+
 @dataclass(frozen=True)
 class ConfidenceStats:
     """How far a deciding localizer's flags can be trusted on this recording.
@@ -750,6 +769,8 @@ class ConfidenceStats:
     calibration: CalibrationFigures | None
     success_m: float = POSE_SUCCESS[0]
     success_deg: float | None = POSE_SUCCESS[1]  # None: position only (heading not estimated)
+    misses_gt_worse: int | None = None  # misses whose ground truth scores GT_WORSE_BY lower
+    confident_misses_gt_worse: int | None = None  # the same among the confident misses
 
     @property
     def coverage(self) -> float:
@@ -769,6 +790,9 @@ class ConfidenceStats:
             "success_within_deg": self.success_deg,
             "score_threshold_coverage_at_precision_0.995": self.curve.best_coverage(0.995),
             "calibration": None if self.calibration is None else self.calibration.to_dict(),
+            "misses_where_ground_truth_scores_lower": self.misses_gt_worse,
+            "confident_misses_where_ground_truth_scores_lower": self.confident_misses_gt_worse,
+            "ground_truth_lower_by": GT_WORSE_BY,
         }
 
 
@@ -818,7 +842,6 @@ def _reason_counts(reasons: Sequence[str]) -> tuple[tuple[str, int], ...]:
     return tuple(sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
 
 
-
 def summarize(results: ScanResults) -> EvaluationSummary:
     """The summary numbers of ``results``.
 
@@ -861,7 +884,14 @@ def summarize(results: ScanResults) -> EvaluationSummary:
         ev = results.evaluated
         flagged = dec.confident & results.localized
         score = np.where(results.localized, dec.score, np.nan)
+        gt_worse = None
+        if dec.gt_score is not None:
+            miss = results.localized & ~correct
+            with np.errstate(invalid="ignore"):
+                gt_worse = miss & (dec.gt_score < dec.score - GT_WORSE_BY)
         confidence = ConfidenceStats(
+            misses_gt_worse=None if gt_worse is None else int(gt_worse.sum()),
+            confident_misses_gt_worse=None if gt_worse is None else int((gt_worse & flagged).sum()),
             evaluated=n_eval,
             confident=int(flagged.sum()),
             confident_correct=int((flagged & correct).sum()),

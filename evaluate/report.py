@@ -57,6 +57,7 @@ from mapkit.evaluate.figures import (
     worst_hypotheses_png,
 )
 from mapkit.evaluate.metrics import (
+    GT_WORSE_BY,
     EvaluationSummary,
     PoseSuccess,
     ScanResults,
@@ -100,6 +101,7 @@ CSV_COLUMNS: tuple[str, ...] = (
     "error_m",
     "heading_error_deg",
     *DECISION_COLUMNS,
+    "gt_score",
     "not_localized_reason",
     "skip_reason",
 )
@@ -201,7 +203,9 @@ def errors_csv_text(results: ScanResults) -> str:
         score, runner, runner_score = dec.score, dec.runner_up_poses, dec.runner_up_score
         cov = dec.covariance
         flags = [_bool_col(dec.confident, ran), _bool_col(dec.ambiguous, ran)]
+        gt_score = dec.gt_score if dec.gt_score is not None else np.full(n, np.nan)
     else:
+        gt_score = np.full(n, np.nan)
         score, runner_score = np.full(n, np.nan), np.full(n, np.nan)
         runner, cov = np.full((n, 3), np.nan), np.full((n, 3, 3), np.nan)
         flags = [[""] * n, [""] * n]
@@ -222,6 +226,7 @@ def errors_csv_text(results: ScanResults) -> str:
         _fmt_col(runner[:, 2], ".6f"),
         _fmt_col(runner_score, ".4f"),
         *(_fmt_col(cov[:, a, b], ".6e") for a, b in COVARIANCE_ENTRIES),
+        _fmt_col(gt_score, ".4f"),
         [_csv_field(r) for r in results.not_localized_reasons],
         [_csv_field(r) for r in results.skip_reasons],
     ]
@@ -340,6 +345,11 @@ def format_summary(summary: EvaluationSummary, *, report_dir: Path | None = None
             text += (
                 f"; calibration: {_pct(cal.coverage)} at {_pct(cal.precision)} on {cal.n_scans} "
                 "synthetic scans"
+            )
+        if conf.misses_gt_worse:
+            text += (
+                f"; {conf.misses_gt_worse} misses ({conf.confident_misses_gt_worse} confident) where the "
+                f"ground truth explains the scan worse than the estimate (score lower by > {GT_WORSE_BY:g})"
             )
         lines.append(text)
     vec = summary.mean_error_vector
@@ -495,6 +505,13 @@ def index_html(
                 f"{conf.confident_correct} / {conf.confident}",
             ),
             _row("ambiguous", str(conf.ambiguous), ""),
+            _row(
+                "misses where the ground truth explains the scan worse (confident ones)",
+                "–"
+                if conf.misses_gt_worse is None
+                else f"{conf.misses_gt_worse} ({conf.confident_misses_gt_worse})",
+                f"ground-truth pose scores > {GT_WORSE_BY:g} below the estimate: suspect the ground truth",
+            ),
             _row(
                 "best coverage at 99.5 % precision (score threshold)",
                 _pct(conf.curve.best_coverage(0.995)),

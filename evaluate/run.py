@@ -85,8 +85,10 @@ LATENCY_SCANS = 500
 #: The same for the correlative method (20-40 ms a scan on the Intel lab): this many, spread
 #: evenly over the recording.
 CORRELATIVE_LATENCY_SCANS = 150
-#: The methods: the trained pose network, and global correlative matching in the map.
-METHODS = ("net", "correlative")
+#: The methods: the trained network (a full-pose proposer through the shared stages, or the
+#: paper's known-heading regression), global correlative matching in the map, and the hybrid
+#: (the network first, the correlative search for the scans it leaves unconfident).
+METHODS = ("net", "correlative", "hybrid")
 
 
 class EvaluationError(MapkitError):
@@ -170,13 +172,20 @@ def resolve_method(method: str, model: object) -> str:
     if method == "auto":
         return "net" if model is not None else "correlative"
     if method not in METHODS:
-        raise UsageError(f"--method must be net or correlative, got {method!r}")
-    if method == "net" and model is None:
-        raise UsageError("--method net needs a model: evaluate BAG --method net --model model.pt")
+        raise UsageError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
+    if method in ("net", "hybrid") and model is None:
+        raise UsageError(f"--method {method} needs a model: evaluate BAG --method {method} --model model.pt")
     if method == "correlative" and model is not None:
-        raise UsageError("--model is for --method net; the correlative method needs only --map")
+        raise UsageError("--model is for --method net or hybrid; the correlative method needs only --map")
     return method
 
+
+def is_proposer(path: Path) -> bool:
+    """Whether the checkpoint at ``path`` is a full-pose proposal model (it goes through the
+    shared stages) rather than the paper's known-heading regression."""
+    from mapkit.train.checkpoint import load_checkpoint
+
+    return load_checkpoint(path).get("kind") == "proposer"
 
 
 def _same_beams(a: ScannerModel, b: ScannerModel) -> bool:
@@ -225,8 +234,13 @@ def evaluate_recording(
     method = resolve_method(opts.method, model)
     if opts.heading not in ("auto", "gt", "model"):
         raise UsageError(f"--heading must be auto, gt or model, got {opts.heading!r}")
-    device = resolve_device(opts.device) if method == "net" else None
-    if method == "correlative":
+    staged = method in ("correlative", "hybrid") or (
+        method == "net" and isinstance(model, (str, Path)) and is_proposer(Path(model))
+    )
+    if method == "hybrid" and not (isinstance(model, (str, Path)) and is_proposer(Path(model))):
+        raise UsageError(f"--method hybrid: {model}: not a full-pose model (trained with the heading known)")
+    device = resolve_device(opts.device) if method == "net" and not staged else None
+    if staged:
         from mapkit.localize.calibrate import CalibrationOptions
         from mapkit.localize.setup import surface_for
 
@@ -234,14 +248,19 @@ def evaluate_recording(
         if opts.calibration is None:
             CalibrationOptions(n_scans=opts.calibration_scans, seed=opts.seed)  # refuses bad counts
         if map_path is None:
-            raise UsageError("--method correlative needs the map: evaluate BAG --map map.yaml")
+            raise UsageError(f"--method {method} needs the map: evaluate BAG --map map.yaml")
     # refuse an existing report, or one below a file, before any work
     check_writable(out_dir, force=force)
 
     model_path: Path | None = None
     loc: Localizer | None = None
     trained_map: dict[str, Any] | None = None
-    if isinstance(model, (str, Path)):
+    if staged and isinstance(model, (str, Path)):
+        from mapkit.train.checkpoint import load_checkpoint
+
+        model_path = Path(model)
+        trained_map = load_checkpoint(model_path)["dataset_meta"].get("map", {})
+    elif isinstance(model, (str, Path)):
         from mapkit.train.infer import NetLocalizer
 
         model_path = Path(model)
@@ -264,7 +283,7 @@ def evaluate_recording(
         if opts.check_map:
             raise EvaluationError(msg + " (use --ignore-map-mismatch to evaluate anyway)")
         say("warning: " + msg)
-    if method == "correlative" and opts.calibration is not None:
+    if staged and opts.calibration is not None:
         from mapkit.localize.calibrate import Calibration
 
         # refused early: before reading the bag
@@ -346,9 +365,10 @@ def evaluate_recording(
     if loc is not None:
         run = _localize_net(loc, ranges, rows, yaw, opts, progress)
     else:
-        run, decisions = _localize_correlative(
-            m, scans.scanner, ranges, rows, yaw, opts, map_frame is not None, progress, say, tell
-        )
+        run, decisions = _localize_staged(
+            method, model_path, m, scans.scanner, ranges, rows, yaw, gt_base, opts, map_frame is not None,
+            progress, say, tell,
+        )  # fmt: skip
     est = run.est
     if heading == "gt":
         est[rows, 2] = np.nan  # not estimated: the report measures no heading error
@@ -448,20 +468,24 @@ def _localize_net(
     return _Run(est, latency, total_s, {"batched_inference_threads": threads})
 
 
-def _localize_correlative(
+def _localize_staged(
+    method: str,
+    model_path: Path | None,
     m: OccupancyMap,
     scanner: ScannerModel,
     ranges: NDArray[np.float32],
     rows: NDArray[np.intp],
     yaw: NDArray[np.float64] | None,
+    gt_base: NDArray[np.float64],
     opts: EvaluateOptions,
     simulated: bool,
     progress: bool,
     say: Callable[[str], None],
     tell: Callable[[str], None],
 ) -> tuple[_Run, LocalizerDecisions]:
-    """The correlative localizer: prepared (calibrated) for the map and the recording's scanner,
-    run on worker processes, then the latency probe in this process."""
+    """A localizer of the shared stages (``correlative``, ``net`` with a full-pose model,
+    ``hybrid``): prepared (calibrated) for the map and the recording's scanner, run on worker
+    processes, then the latency probe in this process."""
     from tqdm import tqdm
 
     from mapkit.evaluate.metrics import CalibrationFigures, LocalizerDecisions
@@ -474,7 +498,8 @@ def _localize_correlative(
     why = "given"
     if opts.surface == "auto":
         why = "auto: recorded by mapkit simulate" if simulated else "auto: a real recording"
-    tell(f"method  correlative, refinement surface {surface} ({why})")
+    what = method if model_path is None else f"{method} ({model_path})"
+    tell(f"method  {what}, refinement surface {surface} ({why})")
     threads = choose_threads(opts.threads)
     cal_opts = (
         None
@@ -493,6 +518,8 @@ def _localize_correlative(
             calibration_options=cal_opts,
             workers=threads,
             progress=_advance(bar),
+            method=method,
+            model=model_path,
         )
     source = f"loaded from {opts.calibration}" if opts.calibration is not None else "calibrated now"
     figures = CalibrationFigures.from_calibration(cal, source)
@@ -514,7 +541,10 @@ def _localize_correlative(
     total_s = time.perf_counter() - t0
     est = np.full((n, 3), np.nan)
     est[rows] = hyp.best()
-    decisions = LocalizerDecisions.from_hypotheses(hyp, rows, n, calibration=figures)
+    # the ground truth scored like the estimates: a miss whose ground truth explains the scan
+    # worse than the estimate points at the ground truth (e.g. stamps lagging in fast turns)
+    gt_score = loc.scorer.score(r, gt_base[rows][:, None, :], threads=threads)[:, 0]
+    decisions = LocalizerDecisions.from_hypotheses(hyp, rows, n, calibration=figures, gt_score=gt_score)
     # latency: one scan per call, one thread, this process; spread over the recording
     k = min(rows.size, CORRELATIVE_LATENCY_SCANS)
     pick = np.unique(np.linspace(0, rows.size - 1, k).round().astype(np.intp)) if k else rows[:0]

@@ -432,6 +432,10 @@ def test_correlative_end_to_end(drive: dict[str, Path]) -> None:
     assert all(0.0 <= float(r["score"]) <= 1.0 and r["confident"] in ("true", "false") for r in rows)
     assert all(float(r["cov_xx"]) > 0 and float(r["cov_yy"]) > 0 for r in rows)
     assert sum(r["confident"] == "true" for r in rows) == conf["confident"]
+    # the ground truth scored like the estimates: right answers score like their ground truth
+    good = [r for r in rows if float(r["error_m"]) < 0.05]
+    assert good and all(abs(float(r["gt_score"]) - float(r["score"])) < 0.1 for r in good)
+    assert conf["misses_where_ground_truth_scores_lower"] is not None
     page = (out / "index.html").read_text()
     assert "Confidence" in page and "within 0.25 m and 5°" in page
 
@@ -516,7 +520,10 @@ def test_method_choice_and_refusals(
     cases = [
         ([bag, "--method", "net", "--map", mp], "--method net needs one: evaluate BAG --model model.pt"),
         ([bag, "--method", "correlative", "--model", "m.pt", "--map", mp], "--model is for --method net"),
-        ([bag, "--model", "m.pt", "--surface", "centre"], "--surface: only for --method correlative"),
+        ([bag, "--model", "m.pt", "--surface", "centre"], "m.pt: no such checkpoint"),
+        ([bag, "--method", "net,magic", "--map", mp], "--method: magic is not one of net, correlative, hybrid"),
+        ([bag, "--method", "correlative,correlative", "--map", mp], "--method names a method twice"),
+        ([bag, "--method", "hybrid", "--map", mp], "--method hybrid needs one"),
         ([bag, "--map", mp, "--calibration-scans", "5"], "calibration needs at least 20 scans"),
         ([bag, "--method", "correlative"], "--method correlative needs one: evaluate BAG --map map.yaml"),
     ]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import math
 
@@ -351,6 +353,35 @@ def test_decisions_from_hypotheses_are_scattered_to_their_scans() -> None:
     assert d.calibration is cal
     with pytest.raises(ValueError, match="1 rows for 2 scans"):
         LocalizerDecisions.from_hypotheses(hyp, [1], 4)
+
+
+def test_misses_whose_ground_truth_explains_the_scan_worse_are_counted() -> None:
+    """Three scans localized: one right, two misses; the ground truth of the second miss scores
+    0.5 below its estimate (a lagging ground truth), the first miss's ground truth scores higher
+    (the localizer is wrong)."""
+    gt = [[0.0, 0.0, 0.0]] * 3
+    est = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.5]]
+    dec = decisions(3, score=[0.9, 0.6, 0.9], confident=[True, False, True])
+    dec = dataclasses.replace(dec, gt_score=np.array([0.9, 0.8, 0.4]))
+    s = summarize(results(gt, est, ["", "", ""], heading_mode="model", decisions=dec))
+    assert s.confidence is not None
+    assert s.confidence.misses_gt_worse == 1 and s.confidence.confident_misses_gt_worse == 1
+    doc = s.to_dict()["confidence"]
+    assert doc["misses_where_ground_truth_scores_lower"] == 1 and doc["ground_truth_lower_by"] == 0.1
+    assert (
+        summarize(
+            results(
+                gt,
+                est,
+                ["", "", ""],
+                heading_mode="model",
+                decisions=decisions(3, score=[0.9, 0.6, 0.9], confident=[True, False, True]),
+            )
+        ).confidence.misses_gt_worse
+        is None
+    )
+    with pytest.raises(ValueError, match="gt_score"):
+        dataclasses.replace(dec, gt_score=np.zeros(2))
 
 
 def test_reason_kinds_leave_the_figures_out() -> None:

@@ -51,10 +51,19 @@ echo "== 8. localize the same drive with nothing but the map (mapkit localize: g
 "$mapkit" localize apartment_run.mcap --map apartment.yaml -o apartment_localized --force --quiet
 "$root/$VENV/bin/evaluate" apartment_run.mcap --map apartment.yaml --method correlative -o apartment_report_correlative --force --quiet
 
+echo
+echo "== 9. the full-pose network: a dataset with every heading, a short training (${DEMO_FULL_MIN:=3} min), then"
+echo "      the simulated drive localized with --method net beside --method correlative, on the same scans"
+"$mapkit" synth --map apartment.yaml --n 50000 --seed 0 --heading uniform -o apartment_ds_uniform --force --quiet
+"$mapkit" train apartment_ds_uniform -o apartment_full.pt --time-budget-min "$DEMO_FULL_MIN" --fresh-poses --force --quiet
+"$mapkit" export apartment_full.pt -o apartment_full.onnx --force
+"$root/$VENV/bin/evaluate" apartment_run.mcap --map apartment.yaml --model apartment_full.pt --method net,correlative \
+    -o apartment_report_methods --force --quiet
+
 intel="$root/../shared/data/intel"
 if [ -f "$intel/intel_map.yaml" ]; then
     echo
-    echo "== 9. the real Intel Research Lab from ../shared/data: clean its map, localize all 910 real scans, evaluate"
+    echo "== 10. the real Intel Research Lab from ../shared/data: clean its map, localize all 910 real scans, evaluate"
     "$mapkit" clean "$intel/intel_map.yaml" -o intel_clean.yaml --force
     "$mapkit" localize "$intel/intel.mcap" --map intel_clean.yaml -o intel_localized --force --quiet
     "$root/$VENV/bin/evaluate" "$intel/intel.mcap" --map intel_clean.yaml --method correlative -o intel_report --force --quiet
@@ -62,5 +71,6 @@ fi
 
 echo
 echo "demo done: everything is in $root/$out/; the evaluation reports are $root/$out/apartment_report/index.html"
-echo "(the network) and $root/$out/apartment_report_correlative/index.html (the map alone; intel_report/ for the real lab)"
+echo "(the network) and $root/$out/apartment_report_correlative/index.html (the map alone; intel_report/ for the real lab);"
+echo "apartment_report_methods/index.html compares the full-pose network with the correlative search"
 echo "(also: *_before_after.png, apartment_ds/preview.png, apartment_model.curves.png, apartment_model.worst.png)"

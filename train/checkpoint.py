@@ -98,10 +98,15 @@ def save_checkpoint(
         "history": _plain(history),
         "extra": _plain(extra or {}),
     }
+    return write_checkpoint_doc(path, doc)
+
+
+def write_checkpoint_doc(path: str | Path, doc: dict[str, Any]) -> Path:
+    """Serialize a checkpoint document in memory, then write it atomically (temp file + rename)."""
     buf = io.BytesIO()
     torch.save(doc, buf)
-    atomic_write_bytes(path, buf.getvalue())
-    return path
+    atomic_write_bytes(Path(path), buf.getvalue())
+    return Path(path)
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:

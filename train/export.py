@@ -11,8 +11,13 @@ The graph holds everything between the raw scan and the pose in metres:
 Inputs: ``ranges`` ``(N, B)`` float32 raw metres in the checkpoint's beam order (``+inf``,
 NaN, 0 or anything outside ``[range_min, range_max]`` is a no return), and, for heading mode
 ``"known"``, ``yaw_rad`` ``(N,)`` float32, the robot base's yaw in the map frame. Output:
-``pose`` ``(N, 2)`` ``(x_m, y_m)`` in the map frame. The batch axis is dynamic. (A model that
-also estimates the heading, 4 network outputs, is refused: no yaw output yet.)
+``pose`` ``(N, 2)`` ``(x_m, y_m)`` in the map frame. The batch axis is dynamic.
+
+A full-pose proposal model (:mod:`mapkit.train.proposer`) exports the same way with its
+proposals decoded in the graph: input ``ranges`` only (no heading), outputs ``poses``
+``(N, K, 3)`` ``[x_m, y_m, yaw_rad]`` of the robot base in the map frame, best first, and
+``scores`` ``(N, K)`` their probabilities (``K`` = ``--proposals``, 8 by default); the
+localizer's refinement and scoring then run outside the graph.
 
 The model's ``metadata_props`` record the mapkit version, the beam count, ``range_max_m``,
 ``range_min_m``, the heading mode and the input names.
@@ -62,17 +67,22 @@ class ExportWrapper(nn.Module):
         return self.norm.denormalize_torch(self.net(x))
 
 
-def export_onnx(checkpoint_path: str | Path, onnx_path: str | Path, *, force: bool = False) -> Path:
+def export_onnx(
+    checkpoint_path: str | Path, onnx_path: str | Path, *, force: bool = False, proposals: int = 8
+) -> Path:
     """Write the checkpoint's model as a self-contained ONNX file (atomically); returns its path.
 
     Raises :class:`~mapkit.errors.OutputExistsError` when ``onnx_path`` exists and ``force``
     is not set, and :class:`~mapkit.train.checkpoint.CheckpointError` (one line) for an
     input that is not a mapkit checkpoint.
     """
-    import onnx
 
     out = Path(onnx_path)
     check_writable(out, force=force)
+    from mapkit.train.checkpoint import load_checkpoint
+
+    if load_checkpoint(checkpoint_path).get("kind") == "proposer":
+        return _export_proposer(checkpoint_path, out, proposals)
     net, spec, norm, meta = load_model(checkpoint_path)
     heading = meta.get("heading") or "known"
     if heading not in _NEEDS_YAW:
@@ -87,6 +97,53 @@ def export_onnx(checkpoint_path: str | Path, onnx_path: str | Path, *, force: bo
     args: tuple[torch.Tensor, ...] = (ranges, yaw) if needs_yaw else (ranges,)
     names = ["ranges", "yaw_rad"] if needs_yaw else ["ranges"]
     dynamic = {name: {0: "batch"} for name in [*names, "pose"]}
+    data = _trace(wrapper, args, names, ["pose"], dynamic)
+    return _finish(data, out, spec, heading, names, "pose: x_m,y_m")
+
+
+class ProposerWrapper(nn.Module):
+    """Raw ranges -> ``(poses (N, K, 3), scores (N, K))``: preprocessing and the proposal network."""
+
+    def __init__(self, net: Any, spec: InputSpec, k: int) -> None:
+        super().__init__()
+        self.net, self.spec, self.k = net, spec, k
+
+    def forward(self, ranges: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = preprocess_ranges_torch(ranges, self.spec, None)
+        p, poses = self.net.propose(x, self.k)
+        return poses.to(torch.float32), p
+
+
+def _export_proposer(checkpoint_path: str | Path, out: Path, proposals: int) -> Path:
+    from mapkit.errors import UsageError
+    from mapkit.train.proposer import load_proposer
+
+    if proposals < 1:
+        raise UsageError(f"--proposals must be >= 1, got {proposals}")
+    net, spec, _ = load_proposer(checkpoint_path)
+    k = min(proposals, net.grid.n_classes)
+    wrapper = ProposerWrapper(net, spec, k).eval()
+    ranges = torch.full((3, spec.beams), spec.range_max_m / 2.0, dtype=torch.float32)
+    dynamic = {"ranges": {0: "batch"}, "poses": {0: "batch"}, "scores": {0: "batch"}}
+    data = _trace(wrapper, (ranges,), ["ranges"], ["poses", "scores"], dynamic)
+    return _finish(
+        data,
+        out,
+        spec,
+        "estimated",
+        ["ranges"],
+        f"poses: (K={k}) x_m,y_m,yaw_rad; scores: probability",
+    )
+
+
+def _trace(
+    wrapper: nn.Module,
+    args: tuple[torch.Tensor, ...],
+    names: list[str],
+    outputs: list[str],
+    dynamic: dict[str, dict[int, str]],
+) -> bytes:
+    """``wrapper`` traced into ONNX bytes (opset :data:`OPSET`, dynamic batch axis)."""
     buf = io.BytesIO()
     with torch.no_grad(), warnings.catch_warnings():
         # The tracer warns about spec constants and shape checks: both are fixed per model.
@@ -99,12 +156,18 @@ def export_onnx(checkpoint_path: str | Path, onnx_path: str | Path, *, force: bo
             args,
             buf,  # type: ignore[arg-type]  # a file object works; the stub says paths only
             input_names=names,
-            output_names=["pose"],
+            output_names=outputs,
             dynamic_axes=dynamic,
             opset_version=OPSET,
             dynamo=False,
         )
-    model = onnx.load_from_string(buf.getvalue())
+    return buf.getvalue()
+
+
+def _finish(data: bytes, out: Path, spec: InputSpec, heading: str, names: list[str], output: str) -> Path:
+    import onnx
+
+    model = onnx.load_from_string(data)
     _drop_branch_output_shapes(model.graph)
     props = {
         "mapkit_version": __version__,
@@ -114,7 +177,7 @@ def export_onnx(checkpoint_path: str | Path, onnx_path: str | Path, *, force: bo
         "range_max_m": repr(spec.range_max_m),
         "heading": heading,
         "inputs": ",".join(names),
-        "output": "pose: x_m,y_m",
+        "output": output,
     }
     for key, value in props.items():
         entry = model.metadata_props.add()

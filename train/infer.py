@@ -11,6 +11,7 @@ in metres, exactly as during validation::
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -78,3 +79,110 @@ class NetLocalizer:
         heading = yaw if yaw is not None else np.full(r.shape[0], np.nan)
         poses = np.concatenate([out, heading[:, None]], axis=1)[:, None, :]  # (N, 1, 3)
         return Hypotheses(poses=poses, scores=np.ones((r.shape[0], 1)), heading_estimated=False)
+
+
+#: Two proposals this close are one: the refinement takes both to the same pose.
+SAME_XY_M = 0.2
+SAME_YAW_RAD = math.radians(5.0)
+
+
+class NetProposer:
+    """The full-pose network as the proposal stage of :class:`~mapkit.localize.pipeline.MapLocalizer`.
+
+    One forward pass per scan (or per chunk, :meth:`propose_batch`) gives the ``k`` most
+    probable place-and-heading classes with their offsets; proposals whose probability is
+    under ``min_ratio`` times the best one's are dropped (they rarely win and each costs a
+    refinement). Returns laser poses ``T_map_laser`` as the protocol asks.
+
+    Args:
+        path: a proposer checkpoint (:mod:`mapkit.train.proposer`).
+        scanner: the scans' scanner (its mount turns base poses into laser poses).
+        k: proposals per scan at most.
+        min_ratio: drop proposals below this share of the best one's probability.
+        mass: keep only the fewest best proposals that hold this share of the probability of
+            the ``k`` (1: all ``k``).
+        threads: torch CPU threads (1: one scan per call is cheapest on one thread).
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        scanner: ScannerModel,
+        *,
+        k: int = 8,
+        min_ratio: float = 0.02,
+        mass: float = 1.0,
+        threads: int = 1,
+    ) -> None:
+        from mapkit.train.proposer import load_proposer
+
+        if k < 1:
+            raise UsageError(f"proposals per scan must be >= 1, got {k}")
+        self.path = Path(path)
+        self.net, self.spec, doc = load_proposer(path)
+        if self.spec.beams != scanner.beam_count:
+            raise UsageError(
+                f"{path}: the model was trained for {self.spec.beams} beams, "
+                f"the scans have {scanner.beam_count}"
+            )
+        self.meta = {
+            key: doc.get(key) for key in ("heading", "epoch", "best_val_m", "train_config", "dataset_meta")
+        }
+        self.scanner = scanner
+        self.k = min(k, self.net.grid.n_classes)
+        self.min_ratio = float(min_ratio)
+        self.mass = float(mass)
+        self.threads = threads
+        self._T_base_laser = scanner.T_base_laser.as_array()
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"path": self.path, "scanner": self.scanner, "k": self.k, "min_ratio": self.min_ratio,
+                "mass": self.mass, "threads": self.threads}  # fmt: skip
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(  # type: ignore[misc]
+            state["path"],
+            state["scanner"],
+            k=state["k"],
+            min_ratio=state["min_ratio"],
+            threads=state["threads"],
+        )
+
+    @torch.inference_mode()
+    def proposals(self, ranges_m: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Scans ``(N, B)`` -> ``(probabilities (N, k), base poses (N, k, 3))``, best first."""
+        if torch.get_num_threads() != self.threads:
+            torch.set_num_threads(self.threads)
+        r = np.asarray(ranges_m, dtype=np.float32)
+        x = torch.from_numpy(preprocess_ranges(r, self.spec))
+        p, poses = self.net.propose(x, self.k)
+        return p.numpy().astype(np.float64), poses.numpy()
+
+    def _laser(self, prob: NDArray[np.float64], base: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The kept proposals as laser poses: above ``min_ratio`` of the best, and none within
+        ``SAME_XY_M`` and ``SAME_YAW_RAD`` of a better one (both would refine to one pose)."""
+        from mapkit.geometry import se2_compose, wrap_angle
+
+        keep: list[int] = []
+        cand = np.flatnonzero(prob >= self.min_ratio * prob[0])
+        if self.mass < 1.0:  # the fewest proposals that hold `mass` of the probability
+            held = np.cumsum(prob[cand]) / max(float(prob.sum()), 1e-12)
+            cand = cand[: int(np.searchsorted(held, self.mass)) + 1]
+        for i in cand.tolist():
+            d_xy = np.hypot(base[keep, 0] - base[i, 0], base[keep, 1] - base[i, 1])
+            d_yaw = np.abs(wrap_angle(base[keep, 2] - base[i, 2]))
+            if not np.any((d_xy < SAME_XY_M) & (d_yaw < SAME_YAW_RAD)):
+                keep.append(i)
+        return np.asarray(se2_compose(base[keep], self._T_base_laser), dtype=np.float64)
+
+    def propose(
+        self, points_laser_m: NDArray[np.float64], yaw_rad: float | None, ranges_m: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        prob, base = self.proposals(np.asarray(ranges_m)[None, :])
+        return self._laser(prob[0], base[0])
+
+    def propose_batch(
+        self, ranges_m: NDArray[np.float64], yaw_rad: NDArray[np.float64] | None
+    ) -> list[NDArray[np.float64]]:
+        prob, base = self.proposals(ranges_m)
+        return [self._laser(prob[i], base[i]) for i in range(prob.shape[0])]

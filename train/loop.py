@@ -29,7 +29,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 import torch
@@ -82,7 +82,9 @@ class TrainConfig:
     filters: tuple[int, ...] = (8, 16, 32)  # resnet stage widths (paper: 16, 32, 64); fast: half
     precision: Literal["auto", "fp32", "bf16"] = "auto"  # auto: bf16 autocast on CUDA and on CPUs
     # with native bf16 (AVX512-BF16 / AMX), else fp32; paper: fp32
-    heading: Literal["known"] = "known"  # the paper's: ring placed by map angle from the true yaw
+    heading: Literal["auto", "known", "estimate"] = "auto"  # known: the paper's model, the ring placed
+    # by map angle from the true yaw; estimate: the full-pose proposal model (mapkit.train.proposer);
+    # auto: estimate on a --heading uniform dataset, known on a --heading fixed one
     split: Literal["random", "spatial"] = "random"
     seed: int = 0
     device: Literal["auto", "cpu", "cuda"] = "auto"
@@ -133,6 +135,8 @@ class TrainConfig:
             raise UsageError(f"precision must be auto, fp32 or bf16, got {self.precision!r}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise UsageError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if self.heading not in ("auto", "known", "estimate"):
+            raise UsageError(f"heading must be auto, known or estimate, got {self.heading!r}")
 
     def model_config(self, ring_beams: int) -> ModelConfig:
         """The network: ``arch`` with ``in_channels``, ``filters`` and ``blocks_per_stage``."""
@@ -293,8 +297,14 @@ def train(
     checkpoint: dict[str, Any] | None = None,
     force: bool = False,
     progress: bool = True,
+    proposer: Any = None,
 ) -> TrainResult:
     """Train a PoseNet on a `mapkit synth` dataset; see the module docstring for the files.
+
+    Which model: ``config.heading`` (:func:`resolve_heading`): on a ``--heading uniform``
+    dataset the full-pose proposal model by default (:func:`mapkit.train.proposer.train_proposer`,
+    shaped by ``proposer``, a :class:`~mapkit.train.proposer.ProposerConfig`), on a
+    ``--heading fixed`` one the paper's known-heading model.
 
     A new run refuses an existing ``out_path`` (or its ``.last.pt``) unless ``force``
     (:func:`check_outputs`, before any work). With ``resume=True`` the run continues from
@@ -319,6 +329,24 @@ def train(
         ckpt = checkpoint if checkpoint is not None else load_checkpoint(last_path(out_path))
     cfg = resolve_config(config, ckpt)
     cfg.validate()
+    heading = resolve_heading(cfg.heading, dataset_dir)
+    if heading == "estimate":
+        from mapkit.train.proposer import train_proposer
+
+        if resume:
+            raise UsageError("--resume is for known-heading models; a full-pose run starts over (--force)")
+        return cast(
+            TrainResult,
+            train_proposer(
+                dataset_dir,
+                out_path,
+                dataclasses.replace(cfg, heading="estimate"),
+                proposer,
+                force=force,
+                progress=progress,
+            ),
+        )
+    cfg = dataclasses.replace(cfg, heading="known")
     dist_info = _dist_from_env(cfg.device)
     try:
         return _train(dataset_dir, out_path, cfg, ckpt, dist_info, progress, choose_threads)
@@ -327,6 +355,19 @@ def train(
             import torch.distributed as dist
 
             dist.destroy_process_group()
+
+
+def resolve_heading(heading: str, dataset_dir: str | Path) -> str:
+    """``known`` or ``estimate`` for ``TrainConfig.heading`` on this dataset (``auto``: ``estimate``
+    when the dataset's poses have uniform headings, else ``known``)."""
+    if heading != "auto":
+        return heading
+    meta_file = Path(dataset_dir) / "meta.json"
+    try:
+        meta = json.loads(meta_file.read_text())
+    except (OSError, ValueError):
+        return "known"  # open_dataset says what is wrong with it
+    return "estimate" if meta.get("options", {}).get("heading_resolved") == "uniform" else "known"
 
 
 def resolve_config(config: TrainConfig | None, ckpt: dict[str, Any] | None) -> TrainConfig:

@@ -22,6 +22,8 @@ EXAMPLES = """examples:
   mapkit localize intel.mcap --map intel_clean.yaml --limit 50 -o try/ --force
   mapkit localize intel.mcap --map intel_clean.yaml --calibration out/intel/calibration.json -o out/again
   mapkit localize robot_bag/ --scan-topic /scan_front --base-frame base_footprint --threads 2 -o out/
+  mapkit localize intel.mcap --map intel_clean.yaml --method net --model intel_full.pt -o out/net
+  mapkit localize intel.mcap --map intel_clean.yaml --method hybrid --model intel_full.pt -o out/hybrid
 """
 
 
@@ -37,6 +39,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
 
     opts = LocalizeOptions(  # refuses --method net and other bad values before any work
         method=args.method,
+        model=args.model,
         scan_topic=args.scan_topic,
         base_frame=args.base_frame,
         surface=args.surface,
@@ -99,8 +102,16 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         "--method",
         default="correlative",
         metavar="METHOD",
-        help="correlative: global correlative matching in the map, the only method that needs no "
-        "heading (default %(default)s)",
+        help="correlative: global correlative matching in the map, needs nothing trained; net: the "
+        "full-pose network's proposals, refined, scored and decided like the correlative ones; "
+        "hybrid: the network, and the correlative search for the scans it leaves unconfident "
+        "(default %(default)s)",
+    )
+    g2.add_argument(
+        "--model",
+        type=Path,
+        metavar="MODEL.pt",
+        help="for --method net and hybrid: a full-pose model (mapkit train on a --heading uniform dataset)",
     )
     g2.add_argument(
         "--surface",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 from pathlib import Path
@@ -84,6 +85,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         blocks_per_stage=args.blocks_per_stage,
         fresh_poses=True if args.fresh_poses else None,
         augment=_train_effects(args),
+        heading=args.heading,
     )
     ckpt = None
     if args.resume:  # read once: its config is shown here and train() continues from it
@@ -103,12 +105,28 @@ def _cmd_train(args: argparse.Namespace) -> int:
         f"seed {config.seed}, {config.threads} threads"
         + (f", resuming from {last_path(out)}" if args.resume else "")
     )
+    from mapkit.train.loop import resolve_heading
+    from mapkit.train.proposer import ProposerConfig
+
+    heading = resolve_heading(config.heading, dataset)
+    if heading == "estimate" and config.augment.is_noop():
+        from mapkit.scans.effects import deployment_effects
+
+        config = dataclasses.replace(config, augment=deployment_effects())  # what train() would use
     if config.fresh_poses or not config.augment.is_noop():
         default = type(config.augment)().as_dict()
         fx = {k: v for k, v in config.augment.as_dict().items() if v != default[k]}
         say(
             f"data    {'fresh poses every epoch' if config.fresh_poses else 'stored scans'}; effects {fx or 'none'}"
         )
+    proposer = ProposerConfig(cell_m=args.place_cell, headings=args.heading_bins)
+    if heading == "estimate":
+        say(
+            f"model   full pose (heading estimated): {args.place_cell:g} m places x {args.heading_bins} "
+            "heading bins, proposals refined and scored by the localizer"
+        )
+    else:
+        say("model   the paper's: position, heading known")
     res = train(
         dataset,
         out,
@@ -117,13 +135,27 @@ def _cmd_train(args: argparse.Namespace) -> int:
         checkpoint=ckpt,
         force=args.force,
         progress=not args.quiet and rank0,
+        proposer=proposer,
     )
     f = res.final
+    if heading == "estimate":
+        rec = ", ".join(
+            f"{100 * v:.1f} % in the top {k.rsplit('_', 1)[1]}"
+            for k, v in f.items()
+            if k.startswith("val_recall_at_")
+        )
+        quality = (
+            f"validation: true pose within reach of a proposal {rec}; top-1 median "
+            f"{f.get('val_top1_median_m', math.nan) * 100:.1f} cm, {f.get('val_top1_yaw_median_deg', math.nan):.1f} deg"
+        )
+    else:
+        quality = (
+            f"best val mean {res.best_val_m * 100:.2f} cm; last: mean {f.get('val_mean_m', math.nan) * 100:.2f} cm, "
+            f"median {f.get('val_median_m', math.nan) * 100:.2f}, p90 {f.get('val_p90_m', math.nan) * 100:.2f}, "
+            f"p99 {f.get('val_p99_m', math.nan) * 100:.2f} cm"
+        )
     say(
-        f"trained {res.epochs} epochs ({res.stopped}) in {res.seconds:.1f} s, {res.samples_per_s:.0f} samples/s; "
-        f"best val mean {res.best_val_m * 100:.2f} cm; last: mean {f.get('val_mean_m', math.nan) * 100:.2f} cm, "
-        f"median {f.get('val_median_m', math.nan) * 100:.2f}, p90 {f.get('val_p90_m', math.nan) * 100:.2f}, "
-        f"p99 {f.get('val_p99_m', math.nan) * 100:.2f} cm"
+        f"trained {res.epochs} epochs ({res.stopped}) in {res.seconds:.1f} s, {res.samples_per_s:.0f} samples/s; {quality}"
     )
     say(f"wrote   {res.best_path} (best), {res.last_path} (last), {res.history_path}")
     if rank0:
@@ -139,10 +171,14 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         description="Train the pose network (the paper's residual 1D CNN) on a `mapkit synth` dataset. "
         "Writes the best checkpoint to -o, the latest to its .last.pt sibling (what --resume continues) "
         "and the per-epoch history to its .history.json sibling, every epoch and atomically. Validation "
-        "reports mean, median, p90 and p99 position error in metres. Heading known (the paper's setting).",
+        "reports mean, median, p90 and p99 position error in metres. On a dataset made with --heading uniform "
+        "it trains the full-pose model by default: the scan in the robot's frame in, place-and-heading "
+        "proposals out (docs/training.md), for mapkit localize --method net; on a --heading fixed dataset "
+        "the paper's known-heading model.",
         epilog="examples:\n"
         "  mapkit train -o model.pt                          # the dataset in mapkit.yaml, fast preset\n"
         "  mapkit train data/apartment -o model.pt --time-budget-min 15\n"
+        "  mapkit train data/intel_uniform -o intel_full.pt --time-budget-min 15 --fresh-poses  # full pose\n"
         "  mapkit train data/apartment -o paper.pt --preset paper --device cuda\n"
         "  mapkit train data/apartment -o model.pt --resume  # continue a killed run\n"
         "  mapkit train data/office -o robust.pt --fresh-poses --aug-noise-sigma 0.02 --aug-obstacles 0.3\n"
@@ -202,6 +238,27 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
     )
     net = p.add_argument_group("network (default: the preset's)")
     net.add_argument("--arch", choices=["resnet", "shallow"], help="the paper's resnet or its shallow model")
+    net.add_argument(
+        "--heading",
+        choices=["auto", "known", "estimate"],
+        default="auto",
+        help="estimate: the full-pose model; known: the paper's model (heading given); auto: estimate on a "
+        "--heading uniform dataset, else known (default %(default)s)",
+    )
+    net.add_argument(
+        "--place-cell",
+        type=positive_float,
+        default=1.5,
+        metavar="M",
+        help="full-pose model: side of its place cells (default %(default)s m)",
+    )
+    net.add_argument(
+        "--heading-bins",
+        type=positive_int,
+        default=12,
+        metavar="N",
+        help="full-pose model: heading classes (default %(default)s)",
+    )
     net.add_argument(
         "--filters", type=int_tuple, metavar="W,W,W", help="stage widths, e.g. 16,32,64 (shallow: one width)"
     )

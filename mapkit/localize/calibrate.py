@@ -33,18 +33,12 @@ from mapkit.fileio import atomic_write_text
 from mapkit.geometry import wrap_angle
 from mapkit.localize.decide import DecisionRule
 from mapkit.localize.pipeline import MapLocalizer
-from mapkit.scans.effects import SensorEffects
+from mapkit.scans.effects import SensorEffects, deployment_effects
 from mapkit.scans.scanner import ScannerModel
 
 __all__ = ["Calibration", "CalibrationOptions", "calibrate", "choose_thresholds", "scanner_sha256"]
 
 _FORMAT = "mapkit-confidence-calibration/1"
-
-
-def _default_effects() -> SensorEffects:
-    return SensorEffects(
-        noise_sigma_m=0.02, dropout_prob=0.02, obstacle_fraction=0.5, people_max=3, boxes_max=1
-    )
 
 
 @dataclass(frozen=True)
@@ -62,7 +56,7 @@ class CalibrationOptions:
 
     n_scans: int = 400
     seed: int = 0
-    effects: SensorEffects = field(default_factory=_default_effects)
+    effects: SensorEffects = field(default_factory=deployment_effects)
     clearance_m: float = 0.2
     target_precision: float = 0.995
     success_xy_m: float = 0.25
@@ -95,10 +89,19 @@ class Calibration:
     scanner_sha256: str
     """Checksum of the beam geometry (:func:`scanner_sha256`): another bag of the same scanner matches."""
     map_sha256: str
+    method: str = "correlative"
+    """The localizer calibrated (``correlative``, ``net``, ``hybrid``)."""
+    model_sha256: str | None = None
+    """Checksum of the proposer model for ``net`` and ``hybrid``."""
+    fallback_rule: DecisionRule | None = None
+    """``hybrid``: the rule for the scans the correlative fallback answered (calibrated on the
+    correlative method alone); ``rule`` is then the network's, which also decides whether to
+    fall back."""
 
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["rule"] = self.rule.as_dict()
+        d["fallback_rule"] = None if self.fallback_rule is None else self.fallback_rule.as_dict()
         return {"format": _FORMAT, **d}
 
     def save(self, path: str | Path) -> Path:
@@ -122,6 +125,8 @@ class Calibration:
         try:
             body = {k: v for k, v in data.items() if k != "format"}
             body["rule"] = DecisionRule.from_dict(body["rule"])
+            if body.get("fallback_rule") is not None:
+                body["fallback_rule"] = DecisionRule.from_dict(body["fallback_rule"])
             return cls(**body)
         except (KeyError, TypeError, UsageError) as err:
             raise MapkitError(f"{p}: damaged calibration file ({err})") from None
@@ -187,6 +192,8 @@ def calibrate(
     from mapkit.scans.synth import ScanMaker, grid_sha256
 
     opts = options or CalibrationOptions()
+    if loc.fallback is not None:
+        return _calibrate_hybrid(loc, opts, workers, progress)
     m, scanner = loc.map, loc.scanner
     rng = np.random.default_rng(opts.seed)
     poses = sample_poses(m, opts.n_scans, rng, clearance_m=opts.clearance_m, heading="uniform")
@@ -218,4 +225,25 @@ def calibrate(
         scanner=scanner.name,
         scanner_sha256=scanner_sha256(scanner),
         map_sha256=grid_sha256(m),
+        method=loc.method,
+        model_sha256=loc.model_sha256,
     )
+
+
+def _calibrate_hybrid(
+    loc: MapLocalizer, opts: CalibrationOptions, workers: int, progress: Callable[[int], None] | None
+) -> Calibration:
+    """A hybrid's two rules: the network's alone (it decides when to fall back, and flags the
+    scans the network answers) and the fallback's alone (it flags the scans answered after the
+    fallback), each calibrated on the same synthetic scans. The figures are the network's."""
+    import dataclasses
+
+    assert loc.fallback is not None
+    n = opts.n_scans
+
+    def half(offset: int) -> Callable[[int], None] | None:  # two passes fill one bar of n scans
+        return None if progress is None else (lambda k: progress((offset + k) // 2))
+
+    first = calibrate(loc.stages(loc.proposer), opts, workers=workers, progress=half(0))
+    second = calibrate(loc.stages(loc.fallback), opts, workers=workers, progress=half(n))
+    return dataclasses.replace(first, method=loc.method, fallback_rule=second.rule)

@@ -70,11 +70,18 @@ def workers_for(n_scans: int, workers: int) -> int:
 
 
 class Proposer(Protocol):
-    """The proposal stage: candidate laser poses for one scan."""
+    """The proposal stage: candidate laser poses for one scan.
 
-    def propose(self, points_laser_m: NDArray[np.float64], yaw_rad: float | None) -> NDArray[np.float64]:
-        """``(M, 2)`` endpoints in the laser frame (and the laser's yaw when known) ->
-        ``(K, 3)`` candidate ``T_map_laser``, best first (``K`` may be 0)."""
+    A proposer that works best on many scans at once (the network) may also define
+    ``propose_batch(ranges_m (N, B), yaw_rad (N,) | None) -> list of (K_i, 3)``; the localizer
+    then asks it once per chunk of scans.
+    """
+
+    def propose(
+        self, points_laser_m: NDArray[np.float64], yaw_rad: float | None, ranges_m: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """``(M, 2)`` endpoints in the laser frame (the laser's yaw when known, and the scan's
+        ``(B,)`` ranges) -> ``(K, 3)`` candidate ``T_map_laser``, best first (``K`` may be 0)."""
         ...
 
 
@@ -146,7 +153,12 @@ class CorrelativeProposer:
     def __setstate__(self, state: dict[str, object]) -> None:
         self.__init__(state["map"], state["params"])  # type: ignore[misc]
 
-    def propose(self, points_laser_m: NDArray[np.float64], yaw_rad: float | None) -> NDArray[np.float64]:
+    def propose(
+        self,
+        points_laser_m: NDArray[np.float64],
+        yaw_rad: float | None,
+        ranges_m: NDArray[np.float64] | None = None,
+    ) -> NDArray[np.float64]:
         from mapkit.localize.correlative import match_bnb
 
         params = self.params
@@ -161,6 +173,14 @@ class CorrelativeProposer:
         return np.asarray(se2_compose(self.T_map_grid, res.poses_xyyaw), dtype=np.float64)
 
 
+def endpoints_laser(ranges_m: NDArray[np.float64], scanner: ScannerModel) -> NDArray[np.float64]:
+    """``(B,)`` ranges -> ``(M, 2)`` endpoints of the beams with a return, laser frame."""
+    ok = ~no_return_mask(ranges_m, scanner)
+    a = scanner.angles_array()[ok]
+    r = ranges_m[ok]
+    return np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
+
+
 def _covariance_of_base(
     cov_laser: NDArray[np.float64], T_map_laser: NDArray[np.float64], T_map_base: NDArray[np.float64]
 ) -> NDArray[np.float64]:
@@ -168,6 +188,8 @@ def _covariance_of_base(
     dx = T_map_base[0] - T_map_laser[0]
     dy = T_map_base[1] - T_map_laser[1]
     J = np.array([[1.0, 0.0, -dy], [0.0, 1.0, dx], [0.0, 0.0, 1.0]])
+    if not np.isfinite(cov_laser).all():  # a refinement too poorly constrained to say
+        return np.full((3, 3), np.nan)
     return np.asarray(J @ cov_laser @ J.T, dtype=np.float64)
 
 
@@ -180,6 +202,11 @@ class MapLocalizer:
         proposer: the proposal stage (default: :class:`CorrelativeProposer` on ``m``).
         options: options of the shared stages.
         top_k: hypotheses kept per scan (distinct places, best first).
+        fallback: a second proposal stage asked only for the scans whose first answer is not
+            ``confident`` (``--method hybrid``: the network first, the correlative search
+            after); its candidates join the first ones and the decision is taken again,
+            with ``fallback_rule`` (the rule calibrated for the fallback's own answers) when
+            set, else ``options.rule``.
     """
 
     def __init__(
@@ -190,6 +217,8 @@ class MapLocalizer:
         options: LocalizerOptions | None = None,
         *,
         top_k: int = 4,
+        fallback: Proposer | None = None,
+        fallback_rule: DecisionRule | None = None,
     ) -> None:
         if not m.free_mask.any():
             raise UsageError("the map has no free space to localize in")
@@ -202,13 +231,17 @@ class MapLocalizer:
         self.options = options or LocalizerOptions()
         self.top_k = top_k
         self.proposer: Proposer = proposer if proposer is not None else CorrelativeProposer(m)
+        self.fallback = fallback
+        self.fallback_rule = fallback_rule
+        #: what the stages are, for calibration files and reports (set by
+        #: :func:`mapkit.localize.setup.build_localizer`)
+        self.method = "correlative"
+        self.model_sha256: str | None = None
         self.lm_field: LMField = prepare_lm(
             m.occupied_mask, m.resolution_m, m.origin.as_array(),
             max_distance_m=self.options.max_distance_m, surface=self.options.surface,
         )  # fmt: skip
         self.scorer = ScanScorer(m, scanner, self.options.beam_model)
-        self._cos = np.cos(scanner.angles_array())
-        self._sin = np.sin(scanner.angles_array())
         self._T_laser_base = se2_inverse(scanner.T_base_laser.as_array())
         floor = np.array([self.options.covariance_floor_xy_m] * 2 + [self.options.covariance_floor_yaw_rad])
         self._cov_floor = np.diag(floor**2)
@@ -234,21 +267,29 @@ class MapLocalizer:
     def rule(self) -> DecisionRule:
         return self.options.rule
 
-    def with_rule(self, rule: DecisionRule) -> MapLocalizer:
-        """This localizer with other decision thresholds (the tables are shared, not rebuilt)."""
+    def with_rule(self, rule: DecisionRule, fallback_rule: DecisionRule | None = None) -> MapLocalizer:
+        """This localizer with other decision thresholds (the tables are shared, not rebuilt);
+        ``fallback_rule`` replaces the fallback's rule when given."""
         from dataclasses import replace
 
         other = object.__new__(MapLocalizer)
         other.__dict__.update(self.__dict__)
         other.options = replace(self.options, rule=rule)
+        if fallback_rule is not None:
+            other.fallback_rule = fallback_rule
+        return other
+
+    def stages(self, proposer: Proposer, fallback: Proposer | None = None) -> MapLocalizer:
+        """This localizer with other proposal stages (refinement and scoring tables shared)."""
+        other = object.__new__(MapLocalizer)
+        other.__dict__.update(self.__dict__)
+        other.proposer, other.fallback = proposer, fallback
         return other
 
     def localize(self, ranges_m: ArrayLike, *, yaw_rad: ArrayLike | None = None) -> Hypotheses:
         """Scans ``(N, B)`` metres -> :class:`Hypotheses` (``top_k`` per scan, decided)."""
         r, yaw = self._check(ranges_m, yaw_rad)
-        return self._collect(
-            self.fix(r[i], None if yaw is None else float(yaw[i])) for i in range(r.shape[0])
-        )
+        return self._collect(iter(self.localize_fixes(r, yaw)))
 
     def localize_parallel(
         self,
@@ -286,12 +327,16 @@ class MapLocalizer:
 
     def endpoints(self, ranges_m: NDArray[np.float64]) -> NDArray[np.float64]:
         """``(B,)`` ranges -> ``(M, 2)`` endpoints of the beams with a return, laser frame."""
-        ok = ~no_return_mask(ranges_m, self._scanner)
-        r = ranges_m[ok]
-        return np.stack([r * self._cos[ok], r * self._sin[ok]], axis=1)
+        return endpoints_laser(ranges_m, self._scanner)
 
-    def fix(self, ranges_m: NDArray[np.float64], yaw_rad: float | None = None) -> ScanFix:
-        """One scan ``(B,)`` through the four stages (``yaw_rad``: the base's yaw, when known)."""
+    def fix(
+        self,
+        ranges_m: NDArray[np.float64],
+        yaw_rad: float | None = None,
+        candidates: NDArray[np.float64] | None = None,
+    ) -> ScanFix:
+        """One scan ``(B,)`` through the four stages (``yaw_rad``: the base's yaw, when known;
+        ``candidates``: the proposal stage's ``(K, 3)`` answer when it was asked already)."""
         rule = self.options.rule
         pts = self.endpoints(ranges_m)
         nan_cov = np.full((3, 3), np.nan)
@@ -299,27 +344,63 @@ class MapLocalizer:
             d = decide(np.zeros((0, 3)), np.zeros(0), pts.shape[0], rule)
             return ScanFix(np.zeros((0, 3)), np.zeros(0), nan_cov, False, d.reason, False, False)
         yaw_laser = None if yaw_rad is None else yaw_rad + self._scanner.T_base_laser.yaw_rad
-        cand = self.proposer.propose(pts, yaw_laser)
+        cand = candidates if candidates is not None else self.proposer.propose(pts, yaw_laser, ranges_m)
+        fix, first = self._refine_score_decide(ranges_m, pts, cand)
+        if self.fallback is not None and not fix.confident:
+            more = self.fallback.propose(pts, yaw_laser, ranges_m)
+            if more.shape[0]:
+                second = self._refine_score_decide(ranges_m, pts, more)[1]
+                both = (np.concatenate(pair) for pair in zip(first, second, strict=True))
+                fix = self._decide_refined(pts.shape[0], *both, rule=self.fallback_rule)
+        return fix
+
+    def _refine_score_decide(
+        self, ranges_m: NDArray[np.float64], pts: NDArray[np.float64], cand: NDArray[np.float64]
+    ) -> tuple[ScanFix, tuple[NDArray[np.float64], ...]]:
+        """Refine candidates ``(K, 3)`` laser poses, score them, decide; also returns the refined
+        ``(base poses (K, 3), scores (K,), laser poses (K, 3), covariances (K, 3, 3))``."""
         if cand.shape[0] == 0:
-            d = decide(np.zeros((0, 3)), np.zeros(0), pts.shape[0], rule)
-            return ScanFix(np.zeros((0, 3)), np.zeros(0), nan_cov, False, d.reason, False, False)
+            empty = (np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+            return self._decide_refined(pts.shape[0], *empty), empty
         ref = refine_lm(self.lm_field, pts, cand, min_points=1)
         T_map_laser = ref.T_map_laser
         T_map_base = se2_compose(T_map_laser, self._T_laser_base)
         scores = self.scorer.score(ranges_m[None, :], T_map_base[None])[0]
-        d = decide(T_map_base, scores, pts.shape[0], rule)
+        refined = (T_map_base, scores, T_map_laser, ref.covariance)
+        return self._decide_refined(pts.shape[0], *refined), refined
+
+    def _decide_refined(
+        self,
+        n_returns: int,
+        T_map_base: NDArray[np.float64],
+        scores: NDArray[np.float64],
+        T_map_laser: NDArray[np.float64],
+        cov_laser: NDArray[np.float64],
+        *,
+        rule: DecisionRule | None = None,
+    ) -> ScanFix:
+        d = decide(T_map_base, scores, n_returns, rule or self.options.rule)
         order = d.order[: self.top_k]
-        cov = nan_cov
+        cov = np.full((3, 3), np.nan)
         if d.localized:
             b = int(order[0])
-            cov = _covariance_of_base(ref.covariance[b], T_map_laser[b], T_map_base[b]) + self._cov_floor
+            cov = _covariance_of_base(cov_laser[b], T_map_laser[b], T_map_base[b]) + self._cov_floor
         return ScanFix(T_map_base[order], scores[order], cov, d.localized, d.reason, d.ambiguous, d.confident)
 
     def localize_fixes(
         self, ranges_m: NDArray[np.float64], yaw_rad: NDArray[np.float64] | None
     ) -> list[ScanFix]:
+        batch = getattr(self.proposer, "propose_batch", None)
+        cands: list[NDArray[np.float64]] | None = None
+        if batch is not None:
+            yaw_laser = None if yaw_rad is None else yaw_rad + self._scanner.T_base_laser.yaw_rad
+            cands = batch(ranges_m, yaw_laser)
         return [
-            self.fix(ranges_m[i], None if yaw_rad is None else float(yaw_rad[i]))
+            self.fix(
+                ranges_m[i],
+                None if yaw_rad is None else float(yaw_rad[i]),
+                None if cands is None else cands[i],
+            )
             for i in range(len(ranges_m))
         ]
 

@@ -99,13 +99,28 @@ DECISION_COLUMNS: tuple[str, ...] = (
 #: Columns of poses.csv, in order.
 POSES_CSV_COLUMNS: tuple[str, ...] = ("stamp_ns", "x_m", "y_m", "yaw_rad", *DECISION_COLUMNS, "reason")
 
-#: Why ``method="net"`` is refused.
+#: Why a known-heading model is refused for ``--method net``.
 NET_REFUSAL = (
-    "a known-heading network cannot localize without a heading; the full-pose network comes in issue 11"
+    "a known-heading network cannot localize without a heading; train a full-pose model on a "
+    "mapkit synth --heading uniform dataset"
 )
 
 _SURFACES = ("auto", "centre", "boundary")
 
+
+def check_proposer_model(path: Path, method: str) -> None:
+    """Refuse, in one line, a ``--model`` that is missing or not a full-pose model (before any work)."""
+    from mapkit.errors import MapkitError
+
+    if not path.is_file():
+        raise UsageError(f"--model {path}: no such file")
+    try:
+        from mapkit.train.checkpoint import load_checkpoint
+    except ImportError:
+        raise UsageError(f"--method {method} needs torch (pip install mapkit[train])") from None
+    doc = load_checkpoint(path)
+    if doc.get("kind") != "proposer":
+        raise MapkitError(f"--method {method}: {path}: {NET_REFUSAL}")
 
 
 @dataclass(frozen=True)
@@ -113,7 +128,10 @@ class LocalizeOptions:
     """How :func:`localize_recording` reads and localizes.
 
     Attributes:
-        method: ``"correlative"`` (the only method that needs nothing but the map).
+        method: ``"correlative"`` (needs nothing but the map), ``"net"`` (the full-pose
+            network's proposals, then the shared stages) or ``"hybrid"`` (the network, and the
+            correlative search for the scans it leaves unconfident); both need ``model``.
+        model: the full-pose model (``mapkit train`` on a ``--heading uniform`` dataset).
         scan_topic: the LaserScan topic (``None``: the bag's only one).
         base_frame: the robot base frame; the laser mount is ``base_frame -> laser`` from
             ``/tf_static`` (identity when absent). Poses are of this frame.
@@ -128,6 +146,7 @@ class LocalizeOptions:
     """
 
     method: str = "correlative"
+    model: Path | None = None
     scan_topic: str | None = None
     base_frame: str = "base_link"
     surface: str = "auto"
@@ -138,12 +157,18 @@ class LocalizeOptions:
     limit: int | None = None
 
     def __post_init__(self) -> None:
-        from mapkit.localize.setup import METHODS
+        from mapkit.localize.setup import ALL_METHODS
 
-        if self.method == "net":
-            raise UsageError(f"--method net: {NET_REFUSAL}")
-        if self.method not in METHODS:
-            raise UsageError(f"unknown method {self.method!r} (known: {', '.join(METHODS)})")
+        if self.method not in ALL_METHODS:
+            raise UsageError(f"unknown method {self.method!r} (known: {', '.join(ALL_METHODS)})")
+        if self.method == "correlative" and self.model is not None:
+            raise UsageError("--model is for --method net or hybrid; correlative needs only the map")
+        if self.method != "correlative":
+            if self.model is None:
+                raise UsageError(
+                    f"--method {self.method} needs --model (a full-pose model from mapkit train)"
+                )
+            check_proposer_model(Path(self.model), self.method)
         if self.surface not in _SURFACES:
             raise UsageError(f"surface must be auto, centre or boundary, got {self.surface!r}")
         if not (isinstance(self.base_frame, str) and self.base_frame.strip("/ ")):
@@ -219,7 +244,6 @@ def poses_csv_text(stamps_ns: ArrayLike, hyp: Hypotheses) -> str:
         row.append("" if ok else (hyp.reason(i) or "not localized"))
         w.writerow(row)
     return buf.getvalue()
-
 
 
 # ------------------------------------------------------------------ the run
@@ -318,6 +342,15 @@ def localize_recording(
         out, [bag_path, map_p] + ([Path(opts.calibration)] if opts.calibration else [])
     )
     m = load_map(map_p)
+    if opts.model is not None:  # a model of another map proposes places of that map
+        from mapkit.scans.synth import grid_sha256
+        from mapkit.train.checkpoint import load_checkpoint
+
+        trained = load_checkpoint(opts.model).get("dataset_meta", {}).get("map", {})
+        if trained.get("grid_sha256") != grid_sha256(m):
+            raise MapkitError(
+                f"--model {opts.model} was trained on another map ({trained.get('path')}), not {map_p}"
+            )
     if opts.calibration is not None:  # refused early: before reading the bag
         from mapkit.scans.synth import grid_sha256
 
@@ -361,8 +394,7 @@ def localize_recording(
     ) as bar:  # fmt: skip
         loc, cal = prepare_localizer(
             m, scanner, surface=surface, calibration=opts.calibration, calibration_options=cal_opts,
-            workers=workers,
-            progress=_advance(bar),
+            workers=workers, progress=_advance(bar), method=opts.method, model=opts.model,
         )  # fmt: skip
     source = f"loaded from {opts.calibration}" if opts.calibration is not None else "calibrated now"
     say(f"calibration {_describe_calibration(cal, source)}")
@@ -400,6 +432,7 @@ def localize_recording(
             "T_base_laser": scanner.T_base_laser.as_array().tolist(),
         },
         "method": opts.method,
+        "model": None if opts.model is None else str(opts.model),
         "surface": surface,
         "simulated_recording": simulated,
         "counts": {

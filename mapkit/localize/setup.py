@@ -18,10 +18,14 @@ from mapkit.localize.refine import Surface
 from mapkit.occupancy.occmap import OccupancyMap
 from mapkit.scans.scanner import ScannerModel
 
-__all__ = ["METHODS", "prepare_localizer", "surface_for"]
+__all__ = ["ALL_METHODS", "METHODS", "build_localizer", "prepare_localizer", "surface_for"]
 
 #: The localization methods that need only the map.
 METHODS = ("correlative",)
+#: Every method of the shared stages: ``net`` (the full-pose network's proposals) and
+#: ``hybrid`` (the network first, the correlative search for scans it leaves unconfident)
+#: need a proposer model (``mapkit train`` on a ``--heading uniform`` dataset).
+ALL_METHODS = ("correlative", "net", "hybrid")
 
 
 def surface_for(choice: str, simulated: bool) -> Surface:
@@ -38,6 +42,39 @@ def surface_for(choice: str, simulated: bool) -> Surface:
     return "centre" if choice == "centre" else "boundary"
 
 
+def build_localizer(
+    m: OccupancyMap,
+    scanner: ScannerModel,
+    *,
+    method: str = "correlative",
+    model: str | Path | None = None,
+    surface: Surface = "centre",
+) -> MapLocalizer:
+    """The stages for ``method`` (uncalibrated: the default decision rule).
+
+    ``net`` and ``hybrid`` load the proposer ``model`` (torch is imported only then).
+    """
+    if method not in ALL_METHODS:
+        raise UsageError(f"method must be one of {', '.join(ALL_METHODS)}, got {method!r}")
+    options = LocalizerOptions(surface=surface)
+    if method == "correlative":
+        return MapLocalizer(m, scanner, options=options)
+    if model is None:
+        raise UsageError(f"--method {method} needs --model (a full-pose model from mapkit train)")
+    from mapkit.fileio import sha256_file
+    from mapkit.train.infer import NetProposer
+
+    proposer = NetProposer(model, scanner)
+    fallback = None
+    if method == "hybrid":
+        from mapkit.localize.pipeline import CorrelativeProposer
+
+        fallback = CorrelativeProposer(m)
+    loc = MapLocalizer(m, scanner, proposer, options, fallback=fallback)
+    loc.method, loc.model_sha256 = method, sha256_file(Path(model))
+    return loc
+
+
 def prepare_localizer(
     m: OccupancyMap,
     scanner: ScannerModel,
@@ -47,8 +84,10 @@ def prepare_localizer(
     calibration_options: CalibrationOptions | None = None,
     workers: int = 1,
     progress: Callable[[int], None] | None = None,
+    method: str = "correlative",
+    model: str | Path | None = None,
 ) -> tuple[MapLocalizer, Calibration]:
-    """A correlative localizer for ``m`` and ``scanner`` with its calibrated confident rule.
+    """A localizer for ``m`` and ``scanner`` with its calibrated confident rule.
 
     Args:
         m: the map.
@@ -59,13 +98,15 @@ def prepare_localizer(
         calibration_options: how to calibrate when calibrating now.
         workers: processes for the calibration.
         progress: called with the number of calibration scans done.
+        method: ``correlative``, ``net`` or ``hybrid`` (:func:`build_localizer`).
+        model: the proposer checkpoint for ``net`` and ``hybrid``.
 
     Raises:
         MapkitError: the calibration file does not belong to this map or scanner.
     """
     from mapkit.scans.synth import grid_sha256
 
-    loc = MapLocalizer(m, scanner, options=LocalizerOptions(surface=surface))
+    loc = build_localizer(m, scanner, method=method, model=model, surface=surface)
     if calibration is not None:
         cal = Calibration.load(calibration)
         if cal.map_sha256 != grid_sha256(m):
@@ -74,6 +115,12 @@ def prepare_localizer(
             raise MapkitError(
                 f"{calibration}: calibrated for another scanner ({cal.scanner}: other beams, range or mount)"
             )
+        if cal.method != loc.method:
+            raise MapkitError(
+                f"{calibration}: calibrated for --method {cal.method}, not --method {loc.method}"
+            )
+        if cal.model_sha256 != loc.model_sha256:
+            raise MapkitError(f"{calibration}: calibrated with another model (its checksum differs)")
     else:
         cal = calibrate(loc, calibration_options, workers=workers, progress=progress)
-    return loc.with_rule(cal.rule), cal
+    return loc.with_rule(cal.rule, cal.fallback_rule), cal

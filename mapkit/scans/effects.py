@@ -45,6 +45,7 @@ __all__ = [
     "SensorEffects",
     "UnmappedObstacles",
     "apply_effects",
+    "deployment_effects",
     "obstacle_ranges",
     "place_obstacles",
 ]
@@ -424,3 +425,14 @@ def apply_effects(
         r = np.where(rng.random((n, b)) < effects.dropout_prob, np.inf, r)
     r = np.where((r < lo) | (r > hi), np.inf, r)
     return r.astype(np.float32)
+
+
+def deployment_effects() -> SensorEffects:
+    """The sensor effects a real recording is assumed to have where nothing else is known: 2 cm
+    range noise, 2 % dropped beams, and unmapped people or a box in half of the scans. The
+    localizer's confident rule is calibrated on scans with them
+    (:class:`mapkit.localize.calibrate.CalibrationOptions`), and the full-pose network trains
+    with them unless told otherwise (a network that never saw a dropped beam fails on them)."""
+    return SensorEffects(
+        noise_sigma_m=0.02, dropout_prob=0.02, obstacle_fraction=0.5, people_max=3, boxes_max=1
+    )
