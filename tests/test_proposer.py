@@ -220,6 +220,21 @@ def test_hybrid_asks_the_fallback_only_for_scans_left_unconfident() -> None:
     assert calls == [] and right.calls == 1 and hyp.confident is not None and hyp.confident[0]
 
 
+def test_a_hybrid_keeps_its_fallback_and_rules_in_worker_processes() -> None:
+    """Workers get the localizer pickled: the fallback, its rule and the method must travel."""
+    import pickle
+
+    m = odd_room()
+    rule = LocalizerOptions().rule.with_confidence(0.6, 0.05)
+    fb_rule = LocalizerOptions().rule.with_confidence(0.3, 0.01)
+    loc = MapLocalizer(m, SCANNER_360, _Counting(np.zeros((1, 3))), fallback=CorrelativeProposer(m))
+    loc = loc.with_rule(rule, fb_rule)
+    loc.method, loc.model_sha256 = "hybrid", "abc"
+    back = pickle.loads(pickle.dumps(loc))
+    assert isinstance(back.fallback, CorrelativeProposer) and back.fallback_rule == fb_rule
+    assert back.options.rule == rule and (back.method, back.model_sha256) == ("hybrid", "abc")
+
+
 # --------------------------------------------------------------------------------------------- export
 
 

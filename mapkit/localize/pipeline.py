@@ -248,10 +248,14 @@ class MapLocalizer:
 
     def __getstate__(self) -> dict[str, object]:
         return {"m": self.map, "scanner": self._scanner, "proposer": self.proposer,
-                "options": self.options, "top_k": self.top_k}  # fmt: skip
+                "options": self.options, "top_k": self.top_k, "fallback": self.fallback,
+                "fallback_rule": self.fallback_rule, "method": self.method,
+                "model_sha256": self.model_sha256}  # fmt: skip
 
     def __setstate__(self, state: dict[str, object]) -> None:
+        method, model_sha256 = state.pop("method"), state.pop("model_sha256")
         self.__init__(**state)  # type: ignore[misc]
+        self.method, self.model_sha256 = method, model_sha256  # type: ignore[assignment]
 
     # -- the Localizer interface --------------------------------------------------------
 
