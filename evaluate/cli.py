@@ -24,7 +24,7 @@ EXAMPLES = """examples:
   evaluate run.mcap                                        # the model in mapkit.yaml, its map; report/ here
   evaluate intel.mcap --model intel.pt --map intel_clean.yaml -o report/intel
   evaluate intel.mcap --map intel_clean.yaml -o report/corr   # correlative: no model, heading unknown
-  evaluate intel.mcap --map intel_clean.yaml --model intel_full.pt --method net,correlative,hybrid -o report/all
+  evaluate intel.mcap --map intel_clean.yaml --model full.pt --method net,correlative,hybrid -o report/all
   evaluate sim.mcap --map apt.yaml --calibration-scans 100 -o report/sim
   evaluate intel.mcap --map intel_clean.yaml --calibration out/intel/calibration.json -o report/again
   evaluate robot_bag/ --scan-topic /scan_front --gt-topic /amcl_pose --max-dt 0.1 -o report/amcl

@@ -224,8 +224,8 @@ def compare_methods(
         (tmp / COMPARISON_JSON).write_text(json.dumps(json_safe(doc), indent=2, allow_nan=False) + "\n")
         (tmp / METHODS_CDF_PNG).write_bytes(_cdf_png(errors))
         (tmp / INDEX_HTML).write_text(_html(figures, agreement, Path(bag)))
-    table = [f"{'method':<12} {'success':>8} {'median':>8} {'heading':>8} {'confident':>10} {'precision':>10} "
-             f"{'latency':>9} {'speed':>6}"]  # fmt: skip
+    head = f"{'method':<12} {'success':>8} {'median':>8} {'heading':>8} {'confident':>10} {'precision':>10} "
+    table = [head + f"{'latency':>9} {'speed':>6}"]
     for name, f in figures.items():
         sp = f["speedup_vs_correlative"]
         table.append(

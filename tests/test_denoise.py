@@ -400,4 +400,7 @@ def test_real_intel_keeps_the_legs_it_sees_from_free_space() -> None:
     n_legs, _ = cv2.connectedComponents(legs.astype(np.uint8), connectivity=8)
     assert n_legs - 1 > 100  # 141 legs and poles
     assert kept.occupied_mask[legs].all()
-    assert rep_off.details["speck_px"] + rep_off.details["salt_px"] > rep.details["speck_px"] + rep.details["salt_px"]
+    assert (
+        rep_off.details["speck_px"] + rep_off.details["salt_px"]
+        > rep.details["speck_px"] + rep.details["salt_px"]
+    )

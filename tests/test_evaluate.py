@@ -521,7 +521,10 @@ def test_method_choice_and_refusals(
         ([bag, "--method", "net", "--map", mp], "--method net needs one: evaluate BAG --model model.pt"),
         ([bag, "--method", "correlative", "--model", "m.pt", "--map", mp], "--model is for --method net"),
         ([bag, "--model", "m.pt", "--surface", "centre"], "m.pt: no such checkpoint"),
-        ([bag, "--method", "net,magic", "--map", mp], "--method: magic is not one of net, correlative, hybrid"),
+        (
+            [bag, "--method", "net,magic", "--map", mp],
+            "--method: magic is not one of net, correlative, hybrid",
+        ),
         ([bag, "--method", "correlative,correlative", "--map", mp], "--method names a method twice"),
         ([bag, "--method", "hybrid", "--map", mp], "--method hybrid needs one"),
         ([bag, "--map", mp, "--calibration-scans", "5"], "calibration needs at least 20 scans"),

@@ -367,7 +367,10 @@ BAD = {
     "calibration of another map": (_other_map_calibration, "calibrated for another map"),
     "no such calibration": (_bag_and("--calibration", "@none.json"), "none.json"),
     "method net without a model": (_bag_and("--method", "net"), "--method net needs --model"),
-    "method net with no such model": (_bag_and("--method", "net", "--model", "@none.pt"), "none.pt: no such file"),
+    "method net with no such model": (
+        _bag_and("--method", "net", "--model", "@none.pt"),
+        "none.pt: no such file",
+    ),
     "model for correlative": (_bag_and("--model", "@none.pt"), "--model is for --method net or hybrid"),
     "unknown method": (_bag_and("--method", "magic"), "unknown method 'magic'"),
     "calibration too small": (_bag_and("--calibration-scans", "5"), "at least 20"),
