@@ -46,7 +46,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from mapkit.errors import UsageError
-from mapkit.geometry import Pose2D, se2_compose, wrap_angle
+from mapkit.geometry import Pose2D, se2_compose
 from mapkit.occupancy.occmap import OccupancyMap
 from mapkit.recordings.trajectories import MapFrame, Trajectory2D
 
@@ -137,7 +137,6 @@ def associate(
         raise UsageError(f"max_dt_ns must be a whole number of nanoseconds >= 0, got {max_dt_ns!r}")
     max_dt = int(max_dt_ns)
     s = traj.stamp_ns
-    pose = traj.xy_yaw
     n, m = t.shape[0], s.shape[0]
     out = np.full((n, 3), np.nan)
     reason = np.full(n, REASON_GAP, dtype=np.int8)
@@ -161,15 +160,7 @@ def associate(
     reason[before & ~ok] = REASON_BEFORE
     reason[after & ~exact] = REASON_AFTER
     reason[ok] = REASON_OK
-    # the weight from two integer differences; float only for the ratio itself
-    span = np.where(inside, s[hi_c] - s[lo_c], 1)
-    alpha = np.where(exact | ~inside, 0.0, d_lo / span)
-    p0, p1 = pose[lo_c], pose[hi_c]
-    dyaw = wrap_angle(p1[:, 2] - p0[:, 2])
-    xy = p0[:, :2] + alpha[:, None] * (p1[:, :2] - p0[:, :2])
-    yaw = wrap_angle(p0[:, 2] + alpha * dyaw)
-    out[ok, :2] = xy[ok]
-    out[ok, 2] = yaw[ok]
+    out = traj.at(t, max_dt)  # NaN exactly where not ok
     return Association(out, ok, reason, gap.astype(np.int64), max_dt)
 
 

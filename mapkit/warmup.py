@@ -73,8 +73,23 @@ def _localizer() -> None:
     MapLocalizer(m, scanner).localize(scan)
 
 
+def _mapping() -> None:
+    """The log-odds ray walk of ``mapkit map-from-bag``."""
+    from mapkit.occupancy.logodds import integrate_scans
+
+    angles = np.linspace(-np.pi / 2, np.pi / 2, 16)
+    ranges = np.full((2, 16), 2.0)
+    ranges[0, 3] = np.inf
+    integrate_scans(ranges, angles, 0.05, 8.0, np.array([[0.0, 0.0, 0.0], [0.3, 0.1, 1.0]]))
+
+
 #: What ``warm_up`` compiles, by name: each entry calls its kernels through the public API.
-STAGES: dict[str, Callable[[], None]] = {"raycast": _raycaster, "refine": _refiner, "localize": _localizer}
+STAGES: dict[str, Callable[[], None]] = {
+    "raycast": _raycaster,
+    "refine": _refiner,
+    "localize": _localizer,
+    "mapping": _mapping,
+}
 
 
 def warm_up(*, verbose: bool = False) -> dict[str, float]:

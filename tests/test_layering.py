@@ -53,6 +53,12 @@ CORE = [
     "mapkit.formats",
     "mapkit.evaluate.groundtruth",
     "mapkit.evaluate.metrics",
+    "mapkit.occupancy.mesh",
+    "mapkit.occupancy.logodds",
+    "mapkit.recordings.mapping",
+    "mapkit.localize.localizability",
+    "mapkit.localize.run",
+    "mapkit.cli",
 ]
 HEAVY = ("torch", "rosbags", "matplotlib", "open3d")
 

@@ -11,7 +11,19 @@ import sys
 from collections.abc import Sequence
 
 from mapkit import __version__
-from mapkit.cli import clean, export, generate, info, localize, simulate, synth, train
+from mapkit.cli import (
+    clean,
+    export,
+    generate,
+    import_mesh,
+    info,
+    localizability,
+    localize,
+    map_from_bag,
+    simulate,
+    synth,
+    train,
+)
 from mapkit.cli.common import Parser, help_formatter, run
 
 __all__ = ["build_parser", "main"]
@@ -35,11 +47,14 @@ def build_parser() -> Parser:
     info.add_parser(sub)
     clean.add_parser(sub)
     generate.add_parser(sub)
+    import_mesh.add_parser(sub)
     synth.add_parser(sub)
     simulate.add_parser(sub)
+    map_from_bag.add_parser(sub)
     train.add_parser(sub)
     export.add_parser(sub)
     localize.add_parser(sub)
+    localizability.add_parser(sub)
     return parser
 
 

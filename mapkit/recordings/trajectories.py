@@ -28,10 +28,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from mapkit.errors import UsageError
-from mapkit.geometry import Pose2D
+from mapkit.geometry import Pose2D, wrap_angle
 from mapkit.recordings.bagfile import (
     BagError,
     decoded_messages,
@@ -115,6 +115,36 @@ class Trajectory2D:
 
     def __len__(self) -> int:
         return int(self.stamp_ns.shape[0])
+
+    def at(self, stamp_ns: ArrayLike, max_dt_ns: int) -> NDArray[np.float64]:
+        """``(N, 3)`` poses at the ``(N,)`` integer-nanosecond stamps, NaN where there is none.
+
+        Interpolated between the neighbouring samples ``s_i <= t <= s_{i+1}`` (x, y linearly,
+        yaw along the shorter arc) when both lie within ``max_dt_ns`` of ``t``; a sample at
+        exactly ``t`` is taken as it is. The one association rule of ``evaluate`` and
+        ``mapkit map-from-bag``.
+        """
+        t = np.asarray(stamp_ns, dtype=np.int64)
+        s, pose = self.stamp_ns, self.xy_yaw
+        n, m = t.shape[0], s.shape[0]
+        out = np.full((n, 3), np.nan)
+        if m == 0 or n == 0:
+            return out
+        hi = np.searchsorted(s, t, side="right")  # first sample after t; hi - 1: the last at or before
+        lo = hi - 1
+        lo_c, hi_c = np.clip(lo, 0, m - 1), np.clip(hi, 0, m - 1)
+        exact = (lo >= 0) & (s[lo_c] == t)
+        inside = (lo >= 0) & (hi < m)
+        d_lo, d_hi = t - s[lo_c], s[hi_c] - t
+        ok = exact | (inside & (d_lo <= max_dt_ns) & (d_hi <= max_dt_ns))
+        # the weight from two integer differences; float only for the ratio itself
+        span = np.where(inside, s[hi_c] - s[lo_c], 1)
+        alpha = np.where(exact | ~inside, 0.0, d_lo / span)
+        p0, p1 = pose[lo_c], pose[hi_c]
+        out[:, :2] = p0[:, :2] + alpha[:, None] * (p1[:, :2] - p0[:, :2])
+        out[:, 2] = wrap_angle(p0[:, 2] + alpha * wrap_angle(p1[:, 2] - p0[:, 2]))
+        out[~ok] = np.nan
+        return out
 
 
 def _pose_of(msg: Any, where: str) -> tuple[Any, Any]:

@@ -1,0 +1,181 @@
+"""``mapkit localizability``: where in a map one scan localizes, before the robot goes there."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from mapkit.cli.common import (
+    Parser,
+    add_effect_options,
+    add_run_options,
+    add_scanner_options,
+    effects_from_args,
+    given_or_recorded,
+    help_formatter,
+    non_negative_float,
+    positive_float,
+    positive_int,
+    say,
+    scanner_from_args,
+)
+
+__all__ = ["add_parser"]
+
+EXAMPLES = """examples:
+  mapkit localizability intel_clean.yaml --scanner-from intel.mcap -o out/intel_loc
+  mapkit localizability map.yaml --step 0.5 --headings 16 -o out/fine           # more detail, longer
+  mapkit localizability map.yaml --method net --model full.pt -o out/net        # the full-pose network
+  mapkit localizability map.yaml --noise-sigma 0.02 --obstacles 0.5 -o out/busy # other sensor effects
+  mapkit localizability intel_clean.yaml --scanner-from intel.mcap --errors report/errors.csv -o out/check
+"""
+
+PNG = "localizability.png"
+JSON = "localizability.json"
+
+
+def _cmd(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from mapkit.errors import UsageError
+    from mapkit.fileio import atomic_directory, check_writable
+    from mapkit.formats import json_safe
+    from mapkit.localize.calibrate import CalibrationOptions
+    from mapkit.localize.localizability import (
+        LocalizabilityOptions,
+        compare_with_errors,
+        localizability,
+        localizability_png,
+        worst_regions,
+    )
+    from mapkit.localize.run import check_proposer_model
+    from mapkit.localize.setup import prepare_localizer
+    from mapkit.occupancy.occmap import load_map
+    from mapkit.scans.effects import SensorEffects, deployment_effects
+    from mapkit.threads import choose_threads
+
+    if args.method not in ("correlative", "net", "hybrid"):
+        raise UsageError(f"--method must be correlative, net or hybrid, got {args.method!r}")
+    if args.method != "correlative":
+        if args.model is None:
+            raise UsageError(f"--method {args.method} needs --model (a full-pose model from mapkit train)")
+        check_proposer_model(args.model, args.method)
+    elif args.model is not None:
+        raise UsageError("--model is for --method net or hybrid; correlative needs only the map")
+    map_path = given_or_recorded(args.map, ("clean_map",), "map", "mapkit localizability MAP.yaml -o out/")
+    out: Path = args.output
+    check_writable(out, force=args.force)
+    if args.errors is not None and not args.errors.is_file():
+        raise UsageError(f"--errors {args.errors}: no such file (evaluate's errors.csv)")
+    effects = effects_from_args(args)
+    if effects.is_noop() and not args.no_effects:
+        effects = deployment_effects()  # what real scans bring, as the calibration assumes
+    elif args.no_effects:
+        effects = SensorEffects()
+    opts = LocalizabilityOptions(step_m=args.step, headings=args.headings, clearance_m=args.clearance,
+                                 effects=effects, seed=args.seed)  # fmt: skip
+    m = load_map(map_path)
+    scanner = scanner_from_args(args)
+    workers = choose_threads(args.threads)
+    say(f"map     {map_path}: {m.grid.shape[1]} x {m.grid.shape[0]} cells of {m.resolution_m:g} m")
+    say(f"scanner {scanner.name}: {scanner.beam_count} beams, {scanner.range_max_m:g} m")
+    with tqdm(
+        total=args.calibration_scans, unit="scan", desc="calibrate", disable=args.quiet, leave=False
+    ) as bar:
+        loc, cal = prepare_localizer(
+            m, scanner, surface="centre" if args.surface == "centre" else "boundary",
+            calibration_options=CalibrationOptions(n_scans=args.calibration_scans, seed=args.seed),
+            workers=workers, progress=lambda k: (bar.update(k - bar.n), None)[1], method=args.method,
+            model=args.model,
+        )  # fmt: skip
+    say(f"calib   {100 * cal.coverage:.1f} % confident at {100 * cal.precision:.1f} % on {cal.n_scans} scans")
+    with tqdm(unit="scan", desc="localize", disable=args.quiet, leave=False) as bar:
+
+        def step(k: int) -> None:
+            bar.update(k - bar.n)
+
+        res = localizability(loc, opts, workers=workers, progress=step)
+    regions = worst_regions(res)
+    doc: dict[str, Any] = {
+        "map": str(map_path),
+        "scanner": scanner.name,
+        "options": {"step_m": opts.step_m, "headings": opts.headings, "clearance_m": opts.clearance_m,
+                    "effects": opts.effects.as_dict(), "seed": opts.seed, "method": args.method,
+                    "model": None if args.model is None else str(args.model)},
+        "summary": res.summary(),
+        "worst_regions": [r.as_dict() for r in regions],
+        "positions": [
+            {"x_m": float(x), "y_m": float(y), **{k: float(v[i]) for k, v in res.figures.items()}}
+            for i, (x, y) in enumerate(res.positions_xy_m.tolist())
+        ],
+    }  # fmt: skip
+    if args.errors is not None:
+        import csv
+
+        with args.errors.open(newline="") as f:
+            rows = [r for r in csv.DictReader(f) if r.get("gt_x_m")]
+        if not rows or "error_m" not in rows[0]:
+            raise UsageError(f"--errors {args.errors}: not an errors.csv of evaluate (no gt_x_m / error_m)")
+        import numpy as np
+
+        gt = np.array([[float(r["gt_x_m"]), float(r["gt_y_m"])] for r in rows])
+        err = np.array([float(r["error_m"]) if r["error_m"] else np.nan for r in rows])
+        doc["against_recording"] = {"errors_csv": str(args.errors), **compare_with_errors(res, gt, err)}
+    png = localizability_png(res, m, title=f"{Path(map_path).name}, {scanner.name}")
+    with atomic_directory(out, force=args.force) as tmp:
+        (tmp / PNG).write_bytes(png)
+        (tmp / JSON).write_text(json.dumps(json_safe(doc), indent=1) + "\n")
+    s = res.summary()
+    say(
+        f"{s['positions']} positions x {s['headings']} headings: {100 * s['wrong']:.1f} % wrong, "
+        f"{100 * s['ambiguous']:.1f} % ambiguous, {100 * s['confident_wrong']:.2f} % confident and wrong"
+    )
+    for r in regions:
+        say(f"  {r.describe()}")
+    if "against_recording" in doc:
+        a = doc["against_recording"]
+        say(f"against {args.errors}: {a}")
+    say(f"wrote   {out / PNG}, {out / JSON}")
+    return 0
+
+
+def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
+    p = sub.add_parser(
+        "localizability",
+        help="where in a map one scan localizes: expected error, wrong, ambiguous and confident-wrong shares",
+        description="Synthesize scans on a lattice of positions over the map's free space (every position at "
+        "--headings headings, the chosen scanner, sensor effects), localize each with a method of the "
+        "shared stages (calibrated as mapkit localize calibrates it) and map, per position, the median "
+        "position error, the share of wrong answers (not within 0.25 m and 5 deg), the share flagged "
+        "ambiguous and the share flagged confident that are wrong. Writes OUT/localizability.png (a panel "
+        "per figure over the map) and OUT/localizability.json (summary, the worst regions, every position); "
+        "prints the worst regions. --errors compares with a real recording's errors (evaluate's errors.csv).",
+        epilog=EXAMPLES,
+        formatter_class=help_formatter(),
+    )
+    p.add_argument("map", nargs="?", type=Path, help="map YAML (default: the cleaned map in mapkit.yaml)")
+    p.add_argument("-o", "--output", type=Path, default=Path("localizability"), help="output directory")
+    p.add_argument("--force", action="store_true", help="replace an existing output directory")
+    add_run_options(p, "worker processes")
+    add_scanner_options(p)
+    g = p.add_argument_group("lattice")
+    g.add_argument("--step", type=positive_float, default=1.0, metavar="M", help="lattice step (default 1 m)")
+    g.add_argument("--headings", type=positive_int, default=8, metavar="N", help="headings per position (8)")
+    g.add_argument(
+        "--clearance", type=non_negative_float, default=0.3, metavar="M", help="from walls (0.3 m)"
+    )
+    g = p.add_argument_group("sensor effects (default: the calibration's, 2 cm noise, 2 % dropouts, people)")
+    add_effect_options(g, "fraction of scans with unmapped people or a box")
+    g.add_argument("--no-effects", action="store_true", help="noise-free scans")
+    g = p.add_argument_group("method")
+    g.add_argument("--method", default="correlative", help="correlative (default), net or hybrid")
+    g.add_argument("--model", type=Path, help="full-pose model for --method net and hybrid")
+    g.add_argument("--surface", choices=["centre", "boundary"], default="boundary",
+                   help="refinement surface: boundary (scans raycast by mapkit, the default here) or centre")  # fmt: skip
+    g.add_argument("--calibration-scans", type=positive_int, default=400, metavar="N", help="(default 400)")
+    g.add_argument(
+        "--errors", type=Path, metavar="CSV", help="evaluate's errors.csv of a real recording to compare"
+    )
+    p.set_defaults(func=_cmd)
