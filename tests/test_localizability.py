@@ -86,6 +86,8 @@ def test_the_prediction_correlates_with_errors_where_the_errors_follow_it(corrid
     err = np.repeat(corridor.figures["error_m"], 4) * rng.uniform(0.8, 1.25, xy.shape[0])
     out = compare_with_errors(corridor, xy, err)
     assert out["cells"] >= 10 and out["error_pearson_log"] > 0.9
+    # the ceiling an exact prediction would reach with these few scans per cell
+    assert 0.0 < out["wrong_pearson_if_prediction_exact"] <= 1.0
     shuffled = compare_with_errors(corridor, xy, rng.permutation(err))
     assert shuffled["error_pearson_log"] < 0.5
     assert compare_with_errors(corridor, xy[:2], err[:2])["cells"] < 3  # too few: said, not computed

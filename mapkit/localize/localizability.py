@@ -293,9 +293,23 @@ def compare_with_errors(
     def log(a: NDArray[np.float64]) -> NDArray[np.float64]:
         return np.asarray(np.log10(np.maximum(a, 0.01)))
 
+    # what the share-wrong correlation would be if the prediction were exact: each cell's real
+    # count drawn from the predicted rate with the cell's number of real scans (sampling noise
+    # alone caps the correlation when cells hold few scans and errors are rare)
+    counts = np.array([len(cells[i]) for i in idx.tolist()])
+    draws = np.random.default_rng(0).binomial(
+        counts[None, :], np.clip(pred_wrong, 0, 1)[None, :], (200, idx.size)
+    )
+    ceiling = [pearson(pred_wrong, d / counts) for d in draws]
+    ceiling_ok = [c for c in ceiling if c is not None]
     return {
         "cells": int(idx.size),
-        "scans": int(sum(len(cells[i]) for i in idx.tolist())),
+        "scans": int(counts.sum()),
+        "wrong_pearson_if_prediction_exact": float(np.median(ceiling_ok)) if ceiling_ok else None,
+        "real_wrong": float(
+            np.concatenate([np.asarray(cells[i]) > SUCCESS_XY_M for i in idx.tolist()]).mean()
+        ),
+        "predicted_wrong": float(np.average(pred_wrong, weights=counts)),
         "error_pearson_log": pearson(log(pred_med), log(real_med)),
         "error_spearman": pearson(ranks(pred_med), ranks(real_med)),
         "wrong_pearson": pearson(pred_wrong, real_wrong),
