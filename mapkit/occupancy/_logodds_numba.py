@@ -34,6 +34,19 @@ def _update(
     lo[idx] = v
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _axis(d: float, c: int, p: float) -> tuple[int, float, float]:  # pragma: no cover - compiled
+    """One axis of the grid walk from ``p`` (in cell ``c``) along direction component ``d``:
+    ``(step, distance between crossings, distance to the first crossing)``."""
+    if d > 0.0:
+        td = 1.0 / d
+        return 1, td, (c + 1.0 - p) * td
+    if d < 0.0:
+        td = -1.0 / d
+        return -1, td, (p - c) * td
+    return 0, np.inf, np.inf
+
+
 @njit(cache=True, nogil=True)
 def integrate(  # type: ignore[no-untyped-def]
     lo,
@@ -117,30 +130,8 @@ def integrate(  # type: ignore[no-untyped-def]
             cy = math.floor(v0)
             ex = math.floor(u1)
             ey = math.floor(v1)
-            if dx > 0.0:
-                sx = 1
-                tdx = 1.0 / dx
-                tmx = (cx + 1.0 - u0) * tdx
-            elif dx < 0.0:
-                sx = -1
-                tdx = -1.0 / dx
-                tmx = (u0 - cx) * tdx
-            else:
-                sx = 0
-                tdx = np.inf
-                tmx = np.inf
-            if dy > 0.0:
-                sy = 1
-                tdy = 1.0 / dy
-                tmy = (cy + 1.0 - v0) * tdy
-            elif dy < 0.0:
-                sy = -1
-                tdy = -1.0 / dy
-                tmy = (v0 - cy) * tdy
-            else:
-                sy = 0
-                tdy = np.inf
-                tmy = np.inf
+            sx, tdx, tmx = _axis(dx, cx, u0)
+            sy, tdy, tmy = _axis(dy, cy, v0)
             # the walk from the start cell to the end cell takes exactly this many steps
             steps = abs(ex - cx) + abs(ey - cy)
             last = steps if not hit else steps - 1  # a hit's end cell is not freed
