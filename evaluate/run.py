@@ -234,10 +234,14 @@ def evaluate_recording(
     method = resolve_method(opts.method, model)
     if opts.heading not in ("auto", "gt", "model"):
         raise UsageError(f"--heading must be auto, gt or model, got {opts.heading!r}")
-    staged = method in ("correlative", "hybrid") or (
-        method == "net" and isinstance(model, (str, Path)) and is_proposer(Path(model))
-    )
-    if method == "hybrid" and not (isinstance(model, (str, Path)) and is_proposer(Path(model))):
+    ckpt: dict[str, Any] | None = None
+    if method in ("net", "hybrid") and isinstance(model, (str, Path)):
+        from mapkit.train.checkpoint import load_checkpoint
+
+        ckpt = load_checkpoint(Path(model))  # read once: its kind picks the path, its dataset the map
+    proposer = ckpt is not None and ckpt.get("kind") == "proposer"
+    staged = method in ("correlative", "hybrid") or (method == "net" and proposer)
+    if method == "hybrid" and not proposer:
         raise UsageError(f"--method hybrid: {model}: not a full-pose model (trained with the heading known)")
     device = resolve_device(opts.device) if method == "net" and not staged else None
     if staged:
@@ -255,11 +259,9 @@ def evaluate_recording(
     model_path: Path | None = None
     loc: Localizer | None = None
     trained_map: dict[str, Any] | None = None
-    if staged and isinstance(model, (str, Path)):
-        from mapkit.train.checkpoint import load_checkpoint
-
-        model_path = Path(model)
-        trained_map = load_checkpoint(model_path)["dataset_meta"].get("map", {})
+    if staged and ckpt is not None:
+        model_path = Path(str(model))
+        trained_map = ckpt["dataset_meta"].get("map", {})
     elif isinstance(model, (str, Path)):
         from mapkit.train.infer import NetLocalizer
 

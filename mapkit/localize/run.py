@@ -108,8 +108,9 @@ NET_REFUSAL = (
 _SURFACES = ("auto", "centre", "boundary")
 
 
-def check_proposer_model(path: Path, method: str) -> None:
-    """Refuse, in one line, a ``--model`` that is missing or not a full-pose model (before any work)."""
+def check_proposer_model(path: Path, method: str) -> dict[str, Any]:
+    """Refuse, in one line, a ``--model`` that is missing or not a full-pose model (before any
+    work); returns the checkpoint read."""
     from mapkit.errors import MapkitError
 
     if not path.is_file():
@@ -121,6 +122,7 @@ def check_proposer_model(path: Path, method: str) -> None:
     doc = load_checkpoint(path)
     if doc.get("kind") != "proposer":
         raise MapkitError(f"--method {method}: {path}: {NET_REFUSAL}")
+    return doc
 
 
 @dataclass(frozen=True)
@@ -168,7 +170,8 @@ class LocalizeOptions:
                 raise UsageError(
                     f"--method {self.method} needs --model (a full-pose model from mapkit train)"
                 )
-            check_proposer_model(Path(self.model), self.method)
+            if not Path(self.model).is_file():
+                raise UsageError(f"--model {self.model}: no such file")
         if self.surface not in _SURFACES:
             raise UsageError(f"surface must be auto, centre or boundary, got {self.surface!r}")
         if not (isinstance(self.base_frame, str) and self.base_frame.strip("/ ")):
@@ -344,9 +347,9 @@ def localize_recording(
     m = load_map(map_p)
     if opts.model is not None:  # a model of another map proposes places of that map
         from mapkit.scans.synth import grid_sha256
-        from mapkit.train.checkpoint import load_checkpoint
 
-        trained = load_checkpoint(opts.model).get("dataset_meta", {}).get("map", {})
+        doc = check_proposer_model(Path(opts.model), opts.method)
+        trained = doc.get("dataset_meta", {}).get("map", {})
         if trained.get("grid_sha256") != grid_sha256(m):
             raise MapkitError(
                 f"--model {opts.model} was trained on another map ({trained.get('path')}), not {map_p}"
