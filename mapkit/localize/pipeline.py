@@ -173,14 +173,6 @@ class CorrelativeProposer:
         return np.asarray(se2_compose(self.T_map_grid, res.poses_xyyaw), dtype=np.float64)
 
 
-def endpoints_laser(ranges_m: NDArray[np.float64], scanner: ScannerModel) -> NDArray[np.float64]:
-    """``(B,)`` ranges -> ``(M, 2)`` endpoints of the beams with a return, laser frame."""
-    ok = ~no_return_mask(ranges_m, scanner)
-    a = scanner.angles_array()[ok]
-    r = ranges_m[ok]
-    return np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
-
-
 def _covariance_of_base(
     cov_laser: NDArray[np.float64], T_map_laser: NDArray[np.float64], T_map_base: NDArray[np.float64]
 ) -> NDArray[np.float64]:
@@ -242,6 +234,8 @@ class MapLocalizer:
             max_distance_m=self.options.max_distance_m, surface=self.options.surface,
         )  # fmt: skip
         self.scorer = ScanScorer(m, scanner, self.options.beam_model)
+        self._cos = np.cos(scanner.angles_array())
+        self._sin = np.sin(scanner.angles_array())
         self._T_laser_base = se2_inverse(scanner.T_base_laser.as_array())
         floor = np.array([self.options.covariance_floor_xy_m] * 2 + [self.options.covariance_floor_yaw_rad])
         self._cov_floor = np.diag(floor**2)
@@ -331,7 +325,9 @@ class MapLocalizer:
 
     def endpoints(self, ranges_m: NDArray[np.float64]) -> NDArray[np.float64]:
         """``(B,)`` ranges -> ``(M, 2)`` endpoints of the beams with a return, laser frame."""
-        return endpoints_laser(ranges_m, self._scanner)
+        ok = ~no_return_mask(ranges_m, self._scanner)
+        r = ranges_m[ok]
+        return np.stack([r * self._cos[ok], r * self._sin[ok]], axis=1)
 
     def fix(
         self,
