@@ -119,15 +119,12 @@ class NetProposer:
         if k < 1:
             raise UsageError(f"proposals per scan must be >= 1, got {k}")
         self.path = Path(path)
-        self.net, self.spec, doc = load_proposer(path)
+        self.net, self.spec, _ = load_proposer(path)
         if self.spec.beams != scanner.beam_count:
             raise UsageError(
                 f"{path}: the model was trained for {self.spec.beams} beams, "
                 f"the scans have {scanner.beam_count}"
             )
-        self.meta = {
-            key: doc.get(key) for key in ("heading", "epoch", "best_val_m", "train_config", "dataset_meta")
-        }
         self.scanner = scanner
         self.k = min(k, self.net.grid.n_classes)
         self.min_ratio = float(min_ratio)

@@ -18,10 +18,8 @@ from mapkit.localize.refine import Surface
 from mapkit.occupancy.occmap import OccupancyMap
 from mapkit.scans.scanner import ScannerModel
 
-__all__ = ["ALL_METHODS", "METHODS", "build_localizer", "prepare_localizer", "surface_for"]
+__all__ = ["ALL_METHODS", "build_localizer", "prepare_localizer", "surface_for"]
 
-#: The localization methods that need only the map.
-METHODS = ("correlative",)
 #: Every method of the shared stages: ``net`` (the full-pose network's proposals) and
 #: ``hybrid`` (the network first, the correlative search for scans it leaves unconfident)
 #: need a proposer model (``mapkit train`` on a ``--heading uniform`` dataset).
