@@ -63,6 +63,7 @@ from mapkit.geometry import se2_compose, se2_inverse, wrap_angle
 from mapkit.localize.interface import Localizer
 from mapkit.localize.pipeline import workers_for
 from mapkit.occupancy.occmap import OccupancyMap, load_map
+from mapkit.progress import bar_to
 from mapkit.scans.scanner import ScannerModel
 
 if TYPE_CHECKING:
@@ -421,15 +422,6 @@ class _Run:
     options: dict[str, Any]
 
 
-def _advance(bar: Any) -> Callable[[int], None]:
-    """A ``progress(n_done)`` callback that moves a tqdm bar to ``n_done``."""
-
-    def step(done: int) -> None:
-        bar.update(done - bar.n)
-
-    return step
-
-
 def _localize_net(
     loc: Localizer,
     ranges: NDArray[np.float32],
@@ -519,7 +511,7 @@ def _localize_staged(
             calibration=opts.calibration,
             calibration_options=cal_opts,
             workers=threads,
-            progress=_advance(bar),
+            progress=bar_to(bar),
             method=method,
             model=model_path,
         )
@@ -539,7 +531,7 @@ def _localize_staged(
     r = np.asarray(ranges[rows], dtype=np.float64)
     t0 = time.perf_counter()
     with tqdm(total=rows.size, unit="scan", desc="localize", disable=not progress, leave=False) as bar:
-        hyp = loc.localize_parallel(r, yaw_rad=yaw, workers=workers, progress=_advance(bar))
+        hyp = loc.localize_parallel(r, yaw_rad=yaw, workers=workers, progress=bar_to(bar))
     total_s = time.perf_counter() - t0
     est = np.full((n, 3), np.nan)
     est[rows] = hyp.best()

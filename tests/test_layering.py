@@ -51,6 +51,7 @@ CORE = [
     "mapkit.occupancy.degrade",
     "mapkit.warmup",
     "mapkit.formats",
+    "mapkit.progress",
     "mapkit.evaluate.groundtruth",
     "mapkit.evaluate.metrics",
     "mapkit.occupancy.mesh",

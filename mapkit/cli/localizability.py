@@ -53,6 +53,7 @@ def _cmd(args: argparse.Namespace) -> int:
     from mapkit.localize.run import check_proposer_model
     from mapkit.localize.setup import prepare_localizer
     from mapkit.occupancy.occmap import load_map
+    from mapkit.progress import bar_to
     from mapkit.scans.effects import SensorEffects, deployment_effects
     from mapkit.threads import choose_threads
 
@@ -87,16 +88,12 @@ def _cmd(args: argparse.Namespace) -> int:
         loc, cal = prepare_localizer(
             m, scanner, surface="centre" if args.surface == "centre" else "boundary",
             calibration_options=CalibrationOptions(n_scans=args.calibration_scans, seed=args.seed),
-            workers=workers, progress=lambda k: (bar.update(k - bar.n), None)[1], method=args.method,
+            workers=workers, progress=bar_to(bar), method=args.method,
             model=args.model,
         )  # fmt: skip
     say(f"calib   {100 * cal.coverage:.1f} % confident at {100 * cal.precision:.1f} % on {cal.n_scans} scans")
     with tqdm(unit="scan", desc="localize", disable=args.quiet, leave=False) as bar:
-
-        def step(k: int) -> None:
-            bar.update(k - bar.n)
-
-        res = localizability(loc, opts, workers=workers, progress=step)
+        res = localizability(loc, opts, workers=workers, progress=bar_to(bar))
     regions = worst_regions(res)
     doc: dict[str, Any] = {
         "map": str(map_path),

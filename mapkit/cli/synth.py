@@ -22,6 +22,7 @@ from mapkit.cli.common import (
     say,
     scanner_from_args,
 )
+from mapkit.progress import bar_to
 
 __all__ = ["add_parser"]
 
@@ -67,10 +68,6 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         f"heading {options.resolved_heading(scanner)}, {options.n} scans, seed {options.seed} -> {args.output}"
     )
     with tqdm(total=options.n, unit="scan", unit_scale=True, desc="synth", disable=args.quiet) as bar:
-
-        def progress(done: int) -> None:
-            bar.update(done - bar.n)
-
         res = synthesize(
             m,
             scanner,
@@ -79,7 +76,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
             region=region,
             force=args.force,
             threads=args.threads,
-            progress=progress,
+            progress=bar_to(bar),
         )
     say(
         f"wrote   {res.path}/ ({res.n} x {res.beams} ranges) in {res.seconds:.1f} s, "

@@ -49,6 +49,7 @@ from mapkit.errors import MapkitError, UsageError
 from mapkit.localize.decide import reason_kind
 from mapkit.localize.interface import Hypotheses
 from mapkit.localize.pipeline import workers_for
+from mapkit.progress import bar_to
 
 if TYPE_CHECKING:
     from mapkit.localize.calibrate import Calibration
@@ -256,15 +257,6 @@ def _pct(v: float) -> str:
     return f"{100 * v:.1f} %" if math.isfinite(v) else "n/a"
 
 
-def _advance(bar: Any) -> Callable[[int], None]:
-    """A ``progress(n_done)`` callback that moves a tqdm bar to ``n_done``."""
-
-    def update(done: int) -> None:
-        bar.update(done - bar.n)
-
-    return update
-
-
 def _describe_scanner(s: ScannerModel) -> str:
     mount = s.T_base_laser
     return (
@@ -397,7 +389,7 @@ def localize_recording(
     ) as bar:  # fmt: skip
         loc, cal = prepare_localizer(
             m, scanner, surface=surface, calibration=opts.calibration, calibration_options=cal_opts,
-            workers=workers, progress=_advance(bar), method=opts.method, model=opts.model,
+            workers=workers, progress=bar_to(bar), method=opts.method, model=opts.model,
         )  # fmt: skip
     source = f"loaded from {opts.calibration}" if opts.calibration is not None else "calibrated now"
     say(f"calibration {_describe_calibration(cal, source)}")
@@ -405,7 +397,7 @@ def localize_recording(
 
     loc_workers = workers_for(n, workers)
     with tqdm(total=n, unit="scan", desc="localize", disable=not progress, leave=False) as bar:
-        hyp = loc.localize_parallel(ranges, workers=loc_workers, progress=_advance(bar))
+        hyp = loc.localize_parallel(ranges, workers=loc_workers, progress=bar_to(bar))
     t_localize = time.perf_counter()
 
     localized = hyp.localized()

@@ -42,6 +42,7 @@ from numpy.typing import NDArray
 from mapkit.errors import UsageError
 from mapkit.occupancy.logodds import LogOddsGrid, LogOddsOptions, integrate_scans, plan_grid
 from mapkit.occupancy.occmap import OccupancyMap
+from mapkit.progress import bar_to
 from mapkit.recordings.bagfile import BagError
 
 __all__ = [
@@ -170,10 +171,6 @@ def map_from_bag(
         f"({plan.x0_m:.3f}, {plan.y0_m:.3f}) m in frame {traj.frame_id}"
     )
     with tqdm(total=n_used, unit="scan", desc="integrate", disable=not progress, leave=False) as bar:
-
-        def advance(done: int) -> None:
-            bar.update(done - bar.n)
-
         grid = integrate_scans(
             ranges,
             sc.angles_array(),
@@ -182,7 +179,7 @@ def map_from_bag(
             poses,
             lo_opts,
             plan=plan,
-            progress=advance,
+            progress=bar_to(bar),
         )
     meta: dict[str, Any] = {
         "made_by": "mapkit map-from-bag",
