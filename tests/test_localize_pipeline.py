@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import pytest
 
-from mapkit.errors import UsageError
+from mapkit.errors import MapkitError, UsageError
 from mapkit.geometry import wrap_angle
 from mapkit.localize.pipeline import LocalizerOptions, MapLocalizer
 from mapkit.occupancy.generate import generate_apartment
@@ -96,6 +97,31 @@ def test_parallel_workers_give_the_same_answers(
     b = apartment.localize_parallel(scans, workers=2)
     np.testing.assert_array_equal(a.poses, b.poses)
     np.testing.assert_array_equal(a.confident, b.confident)
+
+
+class _DiesInAWorker:
+    """A proposer that kills the process it runs in when that is not the test's own."""
+
+    def __init__(self) -> None:
+        self.parent_pid = os.getpid()
+
+    def propose(self, points_laser_m: np.ndarray, yaw_rad: float | None, ranges_m: np.ndarray) -> np.ndarray:
+        if os.getpid() != self.parent_pid:
+            os._exit(3)  # what the kernel's out-of-memory killer does to a worker
+        return np.zeros((0, 3))
+
+
+def test_a_worker_that_dies_is_an_error_not_a_hang(
+    apartment: MapLocalizer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import mapkit.localize.pipeline as pipeline_module
+
+    monkeypatch.setattr(pipeline_module, "SCANS_PER_WORKER", 10)
+    _, scans = _scans(apartment.map, 40, seed=4)
+    dying = MapLocalizer(apartment.map, SCANNER, _DiesInAWorker())
+    assert not dying.localize(scans[:2]).localized().any()  # harmless in this process
+    with pytest.raises(MapkitError, match="worker process died"):
+        dying.localize_parallel(scans, workers=2)
 
 
 def test_bad_input_is_refused() -> None:

@@ -31,13 +31,15 @@ from __future__ import annotations
 import math
 import multiprocessing
 from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mapkit.errors import UsageError
+from mapkit.errors import MapkitError, UsageError
 from mapkit.geometry import se2_compose, se2_inverse
 from mapkit.localize.decide import DecisionRule, decide
 from mapkit.localize.interface import Hypotheses
@@ -313,12 +315,21 @@ class MapLocalizer:
                     progress(len(fixes))
             return self._collect(iter(fixes))
         spans = [(r[s : s + chunk], None if yaw is None else yaw[s : s + chunk]) for s in starts]
+        # an executor, not multiprocessing.Pool: a worker that dies (killed for memory, a crash)
+        # breaks the executor with an error, where a Pool waits for its answer forever
         ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(min(workers, len(spans)), initializer=_init_worker, initargs=(self,)) as pool:
-            for part in pool.imap(_work, spans):
-                fixes.extend(part)
-                if progress is not None:
-                    progress(len(fixes))
+        with ProcessPoolExecutor(
+            min(workers, len(spans)), mp_context=ctx, initializer=_init_worker, initargs=(self,)
+        ) as pool:
+            try:
+                for part in pool.map(_work, spans):
+                    fixes.extend(part)
+                    if progress is not None:
+                        progress(len(fixes))
+            except BrokenProcessPool as e:
+                raise MapkitError(
+                    f"a localization worker process died ({e}); rerun with --threads 1 to see why"
+                ) from None
         return self._collect(iter(fixes))
 
     # -- the stages -------------------------------------------------------------------
