@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from decimal import Decimal
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["json_safe", "stamp_ns_to_tum", "tum_text"]
+__all__ = ["json_safe", "read_tum", "stamp_ns_to_tum", "tum_text"]
 
 
 def json_safe(value: Any) -> Any:
@@ -61,3 +62,42 @@ def tum_text(stamps_ns: ArrayLike, poses: ArrayLike) -> str:
         )
     ]
     return "\n".join(lines) + "\n"
+
+
+def read_tum(path: str | Path) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """A TUM trajectory file -> ``(K,)`` int64 stamps (ns) and ``(K, 3)`` ``[x_m, y_m, yaw_rad]``.
+
+    Reads what :func:`tum_text` writes and what evo and other tools write: ``timestamp tx ty
+    tz qx qy qz qw`` per line, ``#`` comments and blank lines skipped; the yaw is the
+    quaternion's rotation about z (roll and pitch are dropped).
+
+    Raises:
+        UsageError: no such file, a line that is not eight numbers, or no pose at all.
+    """
+    from mapkit.errors import UsageError
+
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise UsageError(f"{p}: cannot read a TUM trajectory ({e.__class__.__name__}: {e})") from None
+    stamps: list[int] = []
+    rows: list[tuple[float, float, float]] = []
+    for k, line in enumerate(text.splitlines(), start=1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        try:
+            v = [float(x) for x in line.split()]
+        except ValueError:
+            v = []
+        if len(v) != 8 or not all(math.isfinite(x) for x in v):
+            raise UsageError(f"{p}:{k}: not a TUM pose (timestamp tx ty tz qx qy qz qw): {line[:60]!r}")
+        _, x, y, _, qx, qy, qz, qw = v
+        stamps.append(int(Decimal(line.split()[0]) * 1_000_000_000))  # exact, as tum_text wrote it
+        rows.append((x, y, math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))))
+    if not rows:
+        raise UsageError(
+            f"{p}: no poses (a TUM trajectory has one 'timestamp tx ty tz qx qy qz qw' per line)"
+        )
+    return np.asarray(stamps, dtype=np.int64), np.asarray(rows, dtype=np.float64)

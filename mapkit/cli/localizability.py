@@ -30,10 +30,66 @@ EXAMPLES = """examples:
   mapkit localizability map.yaml --method net --model full.pt -o out/net        # the full-pose network
   mapkit localizability map.yaml --noise-sigma 0.02 --obstacles 0.5 -o out/busy # other sensor effects
   mapkit localizability intel_clean.yaml --scanner-from intel.mcap --errors report/errors.csv -o out/check
+  mapkit localizability map.yaml --poses route.tum --repeats 8 -o out/route      # along a route to drive
 """
 
 PNG = "localizability.png"
 JSON = "localizability.json"
+AGAINST_PNG = "against_recording.png"
+
+
+def _read_errors(path: Path) -> tuple[Any, Any, Any]:
+    """evaluate's errors.csv -> ``(N, 3)`` ground-truth poses, ``(N,)`` position and heading
+    errors (NaN: not localized), for the rows with a ground truth."""
+    import csv
+
+    import numpy as np
+
+    from mapkit.errors import UsageError
+
+    if not path.is_file():
+        raise UsageError(f"--errors {path}: no such file (evaluate's errors.csv)")
+    need = ("gt_x_m", "gt_y_m", "gt_yaw_rad", "error_m", "heading_error_deg")
+    try:
+        with path.open(newline="") as f:
+            reader = csv.DictReader(f)
+            if not set(need) <= set(reader.fieldnames or ()):
+                raise UsageError(f"--errors {path}: not an errors.csv of evaluate (no {', '.join(need)})")
+            rows = [r for r in reader if r.get("gt_x_m")]
+
+        def num(v: str | None) -> float:
+            return float(v) if v else float("nan")
+
+        gt = np.array([[num(r["gt_x_m"]), num(r["gt_y_m"]), num(r["gt_yaw_rad"])] for r in rows]).reshape(
+            -1, 3
+        )
+        err = np.array([num(r["error_m"]) for r in rows])
+        head = np.array([num(r["heading_error_deg"]) for r in rows])
+    except (ValueError, UnicodeDecodeError, csv.Error) as e:
+        raise UsageError(f"--errors {path}: not an errors.csv of evaluate ({e})") from None
+    keep = np.isfinite(gt).all(axis=1)
+    if not keep.any():
+        raise UsageError(f"--errors {path}: no scan with a ground-truth pose")
+    return gt[keep], err[keep], head[keep]
+
+
+def _comparison_line(a: dict[str, Any]) -> str:
+    """One line of compare_with_errors' figures."""
+
+    def f(v: Any, fmt: str = ".2f") -> str:
+        return "n/a" if v is None else format(v, fmt)
+
+    if a.get("note"):
+        return f"{a['note']} ({a.get('cells', 0)} regions)"
+    share = a.get("real_misses_where_predicted_bad")
+    where = a.get("scans_where_predicted_bad")
+    return (
+        f"{a['cells']} regions of {a['region_m']:g} m, {a['scans']} scans: share wrong r = "
+        f"{f(a['wrong_pearson'])} (exact prediction: {f(a['wrong_pearson_if_prediction_exact'])}), "
+        f"log error r = {f(a['error_pearson_log'])}; per scan AUC {f(a['scan_auc'])}; "
+        f"{a['real_misses']} real misses, {f(None if share is None else 100 * share, '.0f')} % of them "
+        f"where predicted bad ({f(None if where is None else 100 * where, '.0f')} % of the scans)"
+    )
 
 
 def _cmd(args: argparse.Namespace) -> int:
@@ -45,10 +101,13 @@ def _cmd(args: argparse.Namespace) -> int:
     from mapkit.localize.calibrate import CalibrationOptions
     from mapkit.localize.localizability import (
         LocalizabilityOptions,
+        against_recording_png,
         compare_with_errors,
         localizability,
+        localizability_at,
         localizability_png,
         worst_regions,
+        wrong_scans,
     )
     from mapkit.localize.run import check_proposer_model
     from mapkit.localize.setup import prepare_localizer
@@ -68,8 +127,14 @@ def _cmd(args: argparse.Namespace) -> int:
     map_path = given_or_recorded(args.map, ("clean_map",), "map", "mapkit localizability MAP.yaml -o out/")
     out: Path = args.output
     check_writable(out, force=args.force)
-    if args.errors is not None and not args.errors.is_file():
-        raise UsageError(f"--errors {args.errors}: no such file (evaluate's errors.csv)")
+    if args.poses is not None and args.errors is not None:
+        raise UsageError("--errors predicts at the recording's own poses already; give --poses or --errors")
+    recording = _read_errors(args.errors) if args.errors is not None else None
+    route = None
+    if args.poses is not None:
+        from mapkit.formats import read_tum
+
+        route = read_tum(args.poses)[1]
     effects = effects_from_args(args)
     if effects.is_noop() and not args.no_effects:
         effects = deployment_effects()  # what real scans bring, as the calibration assumes
@@ -93,14 +158,19 @@ def _cmd(args: argparse.Namespace) -> int:
         )  # fmt: skip
     say(f"calib   {100 * cal.coverage:.1f} % confident at {100 * cal.precision:.1f} % on {cal.n_scans} scans")
     with tqdm(unit="scan", desc="localize", disable=args.quiet, leave=False) as bar:
-        res = localizability(loc, opts, workers=workers, progress=bar_to(bar))
+        if route is None:
+            res = localizability(loc, opts, workers=workers, progress=bar_to(bar))
+        else:
+            res = localizability_at(loc, route, repeats=args.repeats, effects=effects, seed=args.seed,
+                                    region_m=args.step, workers=workers, progress=bar_to(bar))  # fmt: skip
     regions = worst_regions(res)
     doc: dict[str, Any] = {
         "map": str(map_path),
         "scanner": scanner.name,
         "options": {"step_m": opts.step_m, "headings": opts.headings, "clearance_m": opts.clearance_m,
                     "effects": opts.effects.as_dict(), "seed": opts.seed, "method": args.method,
-                    "model": None if args.model is None else str(args.model)},
+                    "model": None if args.model is None else str(args.model),
+                    "poses": None if args.poses is None else str(args.poses), "repeats": args.repeats},
         "summary": res.summary(),
         "worst_regions": [r.as_dict() for r in regions],
         "positions": [
@@ -108,33 +178,44 @@ def _cmd(args: argparse.Namespace) -> int:
             for i, (x, y) in enumerate(res.positions_xy_m.tolist())
         ],
     }  # fmt: skip
-    if args.errors is not None:
-        import csv
-
-        with args.errors.open(newline="") as f:
-            rows = [r for r in csv.DictReader(f) if r.get("gt_x_m")]
-        if not rows or "error_m" not in rows[0]:
-            raise UsageError(f"--errors {args.errors}: not an errors.csv of evaluate (no gt_x_m / error_m)")
-        import numpy as np
-
-        gt = np.array([[float(r["gt_x_m"]), float(r["gt_y_m"])] for r in rows])
-        err = np.array([float(r["error_m"]) if r["error_m"] else np.nan for r in rows])
-        doc["against_recording"] = {"errors_csv": str(args.errors), **compare_with_errors(res, gt, err)}
+    extra: dict[str, bytes] = {}
+    if recording is not None:
+        gt, err, head = recording
+        real_wrong = wrong_scans(err, head)
+        against: dict[str, Any] = {"errors_csv": str(args.errors), **compare_with_errors(
+            res, gt[:, :2], err, heading_error_deg=head)}  # fmt: skip
+        # the same prediction at the recording's own poses and headings
+        with tqdm(unit="scan", desc="at the recording's poses", disable=args.quiet, leave=False) as bar:
+            at = localizability_at(loc, gt, repeats=args.repeats, effects=effects, seed=args.seed,
+                                   region_m=args.step, workers=workers, progress=bar_to(bar))  # fmt: skip
+        against["at_recording_poses"] = compare_with_errors(
+            at, gt[:, :2], err, heading_error_deg=head, region_m=args.step
+        )
+        doc["against_recording"] = against
+        extra[AGAINST_PNG] = against_recording_png(
+            res, at, gt[:, :2], real_wrong, m, region_m=args.step,
+            title=f"{Path(map_path).name}: prediction ({args.method}) and {args.errors}",
+        )  # fmt: skip
     png = localizability_png(res, m, title=f"{Path(map_path).name}, {scanner.name}")
     with atomic_directory(out, force=args.force) as tmp:
         (tmp / PNG).write_bytes(png)
         (tmp / JSON).write_text(json.dumps(json_safe(doc), indent=1) + "\n")
+        for name, data in extra.items():
+            (tmp / name).write_bytes(data)
     s = res.summary()
+    per = f"poses x {s['repeats']} scans" if route is not None else f"positions x {s['headings']} headings"
     say(
-        f"{s['positions']} positions x {s['headings']} headings: {100 * s['wrong']:.1f} % wrong, "
+        f"{s['positions']} {per}: {100 * s['wrong']:.1f} % wrong, "
         f"{100 * s['ambiguous']:.1f} % ambiguous, {100 * s['confident_wrong']:.2f} % confident and wrong"
     )
     for r in regions:
         say(f"  {r.describe()}")
     if "against_recording" in doc:
         a = doc["against_recording"]
-        say(f"against {args.errors}: {a}")
-    say(f"wrote   {out / PNG}, {out / JSON}")
+        say(f"against {args.errors}:")
+        say(f"  lattice: {_comparison_line(a)}")
+        say(f"  at the recording's poses: {_comparison_line(a['at_recording_poses'])}")
+    say(f"wrote   {', '.join(str(out / n) for n in (PNG, JSON, *extra))}")
     return 0
 
 
@@ -163,6 +244,11 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
     g.add_argument(
         "--clearance", type=non_negative_float, default=0.3, metavar="M", help="from walls (0.3 m)"
     )
+    g.add_argument("--poses", type=Path, metavar="TUM",
+                   help="predict at these base poses instead (a route to drive: TUM trajectory, map frame); "
+                   "--step is then the size of the regions")  # fmt: skip
+    g.add_argument("--repeats", type=positive_int, default=4, metavar="N",
+                   help="scans per pose for --poses and at the poses of --errors (4)")  # fmt: skip
     g = p.add_argument_group("sensor effects (default: the calibration's, 2 cm noise, 2 % dropouts, people)")
     add_effect_options(g, "fraction of scans with unmapped people or a box")
     g.add_argument("--no-effects", action="store_true", help="noise-free scans")
@@ -173,6 +259,8 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
                    help="refinement surface: boundary (scans raycast by mapkit, the default here) or centre")  # fmt: skip
     g.add_argument("--calibration-scans", type=positive_int, default=400, metavar="N", help="(default 400)")
     g.add_argument(
-        "--errors", type=Path, metavar="CSV", help="evaluate's errors.csv of a real recording to compare"
-    )
+        "--errors", type=Path, metavar="CSV",
+        help="evaluate's errors.csv of a real recording to compare with (also predicts at its poses; "
+        "writes OUT/against_recording.png)",
+    )  # fmt: skip
     p.set_defaults(func=_cmd)
