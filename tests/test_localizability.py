@@ -22,6 +22,7 @@ from mapkit.localize.localizability import (
     compare_with_errors,
     localizability,
     localizability_at,
+    predicted_for_scans,
     scan_auc,
     worst_regions,
     wrong_scans,
@@ -235,3 +236,14 @@ def test_the_command_predicts_along_a_route_and_at_a_recordings_poses(tmp_path: 
                   ["--poses", str(errors)]):  # fmt: skip
         out = tmp_path / "x"
         assert main([*base, *extra, "-o", str(out)]) == 2 and not out.exists()
+
+
+def test_a_real_scan_takes_the_nearest_lattice_position_within_a_step() -> None:
+    xy = np.array([[0.5, 0.5], [1.5, 0.5], [0.5, 1.5]])
+    p = np.zeros((3, 1, 3))
+    p[:, 0, :2] = xy
+    figures = {k: np.zeros(3) for k in ("error_m", "wrong", "ambiguous", "confident_wrong")}
+    res = Localizability(xy, 1.0, p, p.copy(), np.ones((3, 1), bool), np.zeros((3, 1), bool), figures, "x")
+    q = np.array([[1.1, 0.6], [0.9, 0.6], [1.4, 1.6], [0.5, 2.3], [5.0, 5.0], [np.nan, 0.0]])
+    # (1.4, 1.6) lies in a cell without a lattice position: its neighbour's nearest, within a step
+    assert predicted_for_scans(res, q).tolist() == [1, 0, 2, 2, -1, -1]

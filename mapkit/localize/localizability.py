@@ -301,22 +301,38 @@ def worst_regions(res: Localizability, *, threshold: float = BAD_SHARE, count: i
 
 def predicted_for_scans(res: Localizability, gt_xy_m: NDArray[np.float64]) -> NDArray[np.int64]:
     """For each of ``(N, 2)`` real positions the index of the prediction that holds it, ``-1``
-    where none does: the lattice position in the same ``step_m`` cell for a lattice result;
+    where none does: the nearest lattice position within one ``step_m`` for a lattice result;
     the same position for :func:`localizability_at` (the poses must be the scans' own)."""
     n = gt_xy_m.shape[0]
+    ok = np.isfinite(gt_xy_m).all(axis=1)
     if res.at_poses:
         xy = res.positions_xy_m
         if xy.shape[0] != n or not np.allclose(xy, gt_xy_m, atol=1e-6, equal_nan=True):
             raise UsageError("a prediction at poses compares only with the scans taken at those poses")
-        return np.where(np.isfinite(gt_xy_m).all(axis=1), np.arange(n), -1)
-    step = res.step_m
-    pred_at = {
-        k: i for i, k in enumerate(map(tuple, np.floor(res.positions_xy_m / step).astype(np.int64).tolist()))
-    }
+        return np.where(ok, np.arange(n), -1)
     out = np.full(n, -1, np.int64)
-    ok = np.isfinite(gt_xy_m).all(axis=1)
-    keys = np.floor(gt_xy_m[ok] / step).astype(np.int64)
-    out[ok] = [pred_at.get(k, -1) for k in map(tuple, keys.tolist())]
+    lat = res.positions_xy_m
+    if lat.shape[0] == 0 or not ok.any():
+        return out
+    step = res.step_m
+    # the lattice is regular: the nearest position lies in the scan's cell or one of its 8 neighbours
+    keys = np.floor(lat / step).astype(np.int64)
+    lo = keys.min(axis=0)
+    index = np.full(tuple((keys.max(axis=0) - lo + 1)[::-1]), -1, np.int64)  # (rows y, cols x)
+    index[keys[:, 1] - lo[1], keys[:, 0] - lo[0]] = np.arange(lat.shape[0])
+    q = gt_xy_m[ok]
+    cell = np.floor(q / step).astype(np.int64) - lo
+    best, best_d = np.full(q.shape[0], -1, np.int64), np.full(q.shape[0], np.inf)
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            cx, cy = cell[:, 0] + dx, cell[:, 1] + dy
+            inside = (cx >= 0) & (cy >= 0) & (cx < index.shape[1]) & (cy < index.shape[0])
+            cand = np.full(q.shape[0], -1, np.int64)
+            cand[inside] = index[cy[inside], cx[inside]]
+            d = np.where(cand >= 0, np.hypot(*(lat[np.maximum(cand, 0)] - q).T), np.inf)
+            closer = d < best_d
+            best[closer], best_d[closer] = cand[closer], d[closer]
+    out[ok] = np.where(best_d <= step, best, -1)
     return out
 
 
@@ -369,7 +385,8 @@ def compare_with_errors(
 
     Args:
         res: the localizability result: a lattice (each real scan takes the prediction of the
-            lattice position in its cell) or :func:`localizability_at` the scans' own poses.
+            nearest lattice position, within one step) or :func:`localizability_at` the scans'
+            own poses.
         gt_xy_m: ``(N, 2)`` ground-truth positions of the real scans (map frame).
         error_m: ``(N,)`` their position errors (NaN: not localized, counted as
             :data:`MISS_ERROR_M`).
