@@ -161,7 +161,7 @@ def _drives(
 
 
 def _train_model(m: Any, scanner: Any, tmp: Path, minutes: float, n: int) -> tuple[Path, dict[str, Any]]:
-    from mapkit.scans.effects import deployment_effects
+    from mapkit.scans.effects import training_effects
     from mapkit.scans.synth import SynthOptions, synthesize
     from mapkit.train.loop import TrainConfig, train
 
@@ -169,7 +169,7 @@ def _train_model(m: Any, scanner: Any, tmp: Path, minutes: float, n: int) -> tup
     ds = tmp / "apartment_uniform_ds"
     synthesize(m, scanner, ds, SynthOptions(n=n, heading="uniform", seed=0), threads=THREADS)
     synth_s = time.perf_counter() - t0
-    augment = deployment_effects()  # the full-pose model's default: what the confident rule is calibrated on
+    augment = training_effects()  # the full-pose model's default
     cfg = TrainConfig.preset_config(
         "fast", time_budget_min=minutes, threads=THREADS, fresh_poses=True, augment=augment
     )

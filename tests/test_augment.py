@@ -110,6 +110,19 @@ def test_missing_map_is_one_clear_error(ds_path: Path, tmp_path: Path) -> None:
     Augmenter.for_dataset(open_dataset(copy), SensorEffects(noise_sigma_m=0.01), fresh=False, split="random")
 
 
+def test_vanished_structure_on_stored_scans_only_lengthens_beams(ds_path: Path) -> None:
+    ds = open_dataset(ds_path)
+    aug = Augmenter.for_dataset(ds, SensorEffects(vanished_fraction=1.0), fresh=False, split="random")
+    assert aug.map is not None  # the effect needs the map, so it is loaded
+    raw = np.asarray(ds.ranges_m[:64])
+    poses = np.asarray(ds.poses[:64], dtype=np.float64)
+    before = decode_no_return(raw, aug.scanner)
+    after = aug.apply(raw, poses, np.random.default_rng(0))
+    both = np.isfinite(before) & np.isfinite(after)
+    assert not (after[both] < before[both] - 1e-4).any()
+    assert (np.where(both, after - before, 0.0) > 0.1).any(axis=1).mean() > 0.5
+
+
 def test_train_command_takes_the_augmentation_options(
     ds_path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -118,12 +131,14 @@ def test_train_command_takes_the_augmentation_options(
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "m.pt"
     args = ["train", str(ds_path), "-o", str(out), "--epochs", "1", "--threads", "1", "--quiet"]
-    args += ["--fresh-poses", "--aug-noise-sigma", "0.02", "--aug-obstacles", "0.25", "--batch-size", "64"]
+    args += ["--fresh-poses", "--aug-noise-sigma", "0.02", "--aug-obstacles", "0.25", "--aug-vanished", "0.5"]
+    args += ["--batch-size", "64"]
     assert main(args) == 0
     assert "fresh poses every epoch" in capsys.readouterr().out
     cfg = load_checkpoint(out)["train_config"]
     assert cfg["fresh_poses"] is True and cfg["batch_size"] == 64
     assert cfg["augment"]["noise_sigma_m"] == 0.02 and cfg["augment"]["obstacle_fraction"] == 0.25
+    assert cfg["augment"]["vanished_fraction"] == 0.5
     with pytest.raises(SystemExit) as info:  # argparse refuses the value
         main([*args[:-2], "--aug-dropout", "2", "--force"])
     assert info.value.code == 2

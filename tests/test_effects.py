@@ -73,6 +73,9 @@ def test_defaults_are_a_noop_and_round_trip() -> None:
         ({"obstacle_fraction": 0.5, "people_max": 0, "boxes_max": 0}, "needs people_max or boxes_max"),
         ({"obstacle_fraction": 0.5, "obstacle_radius_m": 0.4}, "leaves no room"),
         ({"dropout_prob": "0.1"}, "dropout_prob"),
+        ({"vanished_fraction": 1.5}, "vanished_fraction"),
+        ({"vanished_max": 9}, "vanished_max"),
+        ({"vanished_fraction": 0.5, "vanished_max": 0}, "needs vanished_max"),
     ],
 )
 def test_bad_options(kwargs: dict[str, object], needle: str) -> None:
@@ -333,3 +336,36 @@ def test_no_obstacles_when_the_fraction_is_zero() -> None:
     obs = place_obstacles(POSES, APARTMENT, SensorEffects(), rng())
     assert not obs.affected.any() and not obs.circle_valid.any() and not obs.box_valid.any()
     assert np.all(np.isinf(obstacle_ranges(obs, POSES, ANGLES)))
+
+
+# ================================================================ vanished map structure
+
+
+def test_vanished_structure_lengthens_beams_to_the_next_surface() -> None:
+    from mapkit.scans.raycast import Raycaster
+
+    caster = Raycaster(APARTMENT)
+    poses = POSES[:300]
+    raw = caster.cast(poses, ANGLES, LIMITS["range_max_m"])
+    eff = SensorEffects(vanished_fraction=1.0, vanished_max=2)
+    out = apply_effects(raw, poses, ANGLES, APARTMENT, eff, rng(3), caster=caster, **LIMITS)
+    finite = np.isfinite(raw)
+    changed = finite & ~(out == raw)
+    assert not (np.isfinite(out) & (out < raw - 1e-5)).any()  # never shorter
+    share = changed.mean()
+    assert 0.02 < share < 0.3  # one or two sectors per scan, not the whole scan
+    assert changed.any(axis=1).mean() > 0.9  # (nearly) every scan: the fraction is 1
+    longer = out[changed & np.isfinite(out)] - raw[changed & np.isfinite(out)]
+    assert longer.min() >= 0.15 - 1e-4 and np.median(longer) > 0.5  # through the wall, to what lies beyond
+    # the sectors are contiguous runs of beams (a vanished thing), not scattered beams
+    runs = np.diff(changed.astype(np.int8), axis=1)
+    assert (runs == 1).sum() <= 2 * 300 + 300
+    # the same generator state gives the same scans; a fraction of 0 is a no-op
+    again = apply_effects(raw, poses, ANGLES, APARTMENT, eff, rng(3), **LIMITS)  # builds its own caster
+    np.testing.assert_array_equal(out, again)
+    none = apply_effects(raw, poses, ANGLES, APARTMENT, SensorEffects(), rng(3), **LIMITS)
+    np.testing.assert_array_equal(none, np.where(raw > LIMITS["range_max_m"], np.inf, raw))
+    half = apply_effects(
+        raw, poses, ANGLES, APARTMENT, SensorEffects(vanished_fraction=0.5), rng(3), **LIMITS
+    )
+    assert 0.3 < (half != raw).any(axis=1).mean() < 0.7

@@ -84,7 +84,7 @@ class Augmenter:
     @classmethod
     def for_dataset(cls, ds: Dataset, effects: SensorEffects, *, fresh: bool, split: str) -> Augmenter:
         scanner = ScannerModel.from_dict(ds.meta["scanner"])
-        need_map = fresh or effects.obstacle_fraction > 0
+        need_map = fresh or effects.obstacle_fraction > 0 or effects.vanished_fraction > 0
         m = load_dataset_map(ds) if need_map else None
         aug = cls(ds, scanner, effects, m)
         if fresh and m is not None:
@@ -105,7 +105,8 @@ class Augmenter:
         r = decode_no_return(ranges_m, self.scanner)
         if self.effects.is_noop():
             return r
-        # apply_effects needs a map only for unmapped obstacles
+        # apply_effects needs a map only for unmapped obstacles and vanished structure
+        vanish = self.map is not None and self.effects.vanished_fraction > 0
         return apply_effects(
             r,
             se2_compose(poses, self.scanner.T_base_laser.as_array()),
@@ -115,7 +116,18 @@ class Augmenter:
             rng,
             range_min_m=self.scanner.range_min_m,
             range_max_m=self.scanner.range_max_m,
+            caster=self._scan_maker().caster if vanish else None,
         )
+
+    def _scan_maker(self) -> ScanMaker:
+        """The map's scan maker (and raycaster), built once."""
+        if self.map is None:
+            raise DatasetError("fresh poses need the dataset's map")
+        if self._maker is None:
+            opts = self.dataset.meta.get("options", {})
+            unknown: Literal["occupied", "free"] = "free" if opts.get("unknown") == "free" else "occupied"
+            self._maker = ScanMaker(self.map, self.scanner, self.effects, unknown=unknown, threads=1)
+        return self._maker
 
     def fresh_epoch(
         self, n: int, rng: np.random.Generator
@@ -148,11 +160,8 @@ class Augmenter:
             raise DatasetError("fresh poses: the training blocks of the spatial split hold too little space")
         poses = np.concatenate(kept)
         laser = se2_compose(poses, self.scanner.T_base_laser.as_array())
-        if self._maker is None:
-            unknown: Literal["occupied", "free"] = "free" if opts.get("unknown") == "free" else "occupied"
-            self._maker = ScanMaker(self.map, self.scanner, self.effects, unknown=unknown, threads=1)
         # +inf no returns; with no effects on, only the range limits
-        return self._maker.scans_at(laser, rng, encode=False), poses
+        return self._scan_maker().scans_at(laser, rng, encode=False), poses
 
 
 class _NoMap:

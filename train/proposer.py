@@ -471,9 +471,9 @@ def train_proposer(
         raise DatasetError(f"{ds.path}: the {cfg.split} split needs training and validation samples")
     val_rows = val_rows[:4000]
     if cfg.augment.is_noop():  # a network that never saw a dropped beam fails on real scans
-        from mapkit.scans.effects import deployment_effects
+        from mapkit.scans.effects import training_effects
 
-        cfg = dataclasses.replace(cfg, augment=deployment_effects())
+        cfg = dataclasses.replace(cfg, augment=training_effects())
     aug = Augmenter.for_dataset(ds, cfg.augment, fresh=cfg.fresh_poses, split=cfg.split)
 
     def stored(

@@ -244,6 +244,13 @@ def add_effect_options(g: argparse._ArgumentGroup, obstacles_help: str) -> None:
         help="round ranges to multiples of this",
     )
     g.add_argument("--obstacles", type=fraction, default=0.0, metavar="F", help=obstacles_help)
+    g.add_argument(
+        "--vanished",
+        type=fraction,
+        default=0.0,
+        metavar="F",
+        help="fraction of scans in which mapped things are gone (beams see through 1-2 sectors)",
+    )
 
 
 def add_run_options(p: argparse.ArgumentParser, threads_help: str) -> None:
@@ -266,6 +273,7 @@ def effects_from_args(args: argparse.Namespace) -> SensorEffects:
         spurious_prob=args.spurious,
         quantization_m=args.quantization,
         obstacle_fraction=args.obstacles,
+        vanished_fraction=args.vanished,
     )
 
 

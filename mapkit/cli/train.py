@@ -47,6 +47,7 @@ def _train_effects(args: argparse.Namespace) -> SensorEffects | None:
         "dropout_prob": args.aug_dropout,
         "spurious_prob": args.aug_spurious,
         "obstacle_fraction": args.aug_obstacles,
+        "vanished_fraction": args.aug_vanished,
     }
     given = {k: v for k, v in given.items() if v is not None}
     return SensorEffects(**given) if given else None
@@ -110,9 +111,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     heading = resolve_heading(config.heading, dataset)
     if heading == "estimate" and config.augment.is_noop():
-        from mapkit.scans.effects import deployment_effects
+        from mapkit.scans.effects import training_effects
 
-        config = dataclasses.replace(config, augment=deployment_effects())  # what train() would use
+        config = dataclasses.replace(config, augment=training_effects())  # what train() would use
     if config.fresh_poses or not config.augment.is_noop():
         default = type(config.augment)().as_dict()
         fx = {k: v for k, v in config.augment.as_dict().items() if v != default[k]}
@@ -236,6 +237,10 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
     aug.add_argument(
         "--aug-obstacles", type=fraction, metavar="F", help="fraction of scans with unmapped people and boxes"
     )
+    aug.add_argument(
+        "--aug-vanished", type=fraction, metavar="F",
+        help="fraction of scans in which mapped things are gone (needs the map: --fresh-poses or a dataset's map)",
+    )  # fmt: skip
     net = p.add_argument_group("network (default: the preset's)")
     net.add_argument("--arch", choices=["resnet", "shallow"], help="the paper's resnet or its shallow model")
     net.add_argument(

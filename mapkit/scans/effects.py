@@ -7,6 +7,14 @@ to the sensor heading (a beam's direction in the map frame is ``yaw_rad + angle`
 
 :func:`apply_effects` applies, in this order:
 
+0. **Vanished map structure** (``vanished_fraction`` of the scans, chosen per scan): the map
+   holds things that are gone (a door open now, a chair moved, people who stood there while
+   it was mapped, glass seen at an angle). In ``1..vanished_max`` angular sectors per chosen
+   scan, each as wide as ``VANISHED_WIDTH_RANGE_M`` at the range of its centre beam, the beams
+   pass through their first surface (``VANISHED_DEPTH_RANGE_M`` deep) and read the next one
+   (or nothing). Real recordings show it: at their ground truth 8 % (Intel) and 15 % (CSAIL)
+   of the beams read more than 0.3 m longer than the map allows, where unmapped obstacles
+   only ever shorten them.
 1. **Unmapped obstacles** (``obstacle_fraction`` of the scans, chosen per scan): circles
    ("people") and rectangles ("boxes") placed by :func:`place_obstacles`; a beam's range
    becomes ``min(map range, distance to the first obstacle it hits)``, with analytic
@@ -31,29 +39,43 @@ import math
 import numbers
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from mapkit.errors import UsageError
+from mapkit.geometry import wrap_angle
 from mapkit.occupancy.occmap import OccupancyMap
 from mapkit.scans.sampling import clearance_ok
+
+if TYPE_CHECKING:
+    from mapkit.scans.raycast import Raycaster
 
 __all__ = [
     "BOX_SIDE_RANGE_M",
     "PERSON_RADIUS_RANGE_M",
+    "VANISHED_DEPTH_RANGE_M",
+    "VANISHED_WIDTH_RANGE_M",
     "SensorEffects",
     "UnmappedObstacles",
     "apply_effects",
     "deployment_effects",
     "obstacle_ranges",
     "place_obstacles",
+    "training_effects",
 ]
 
 #: Radius of a person, metres: drawn uniformly from this range.
 PERSON_RADIUS_RANGE_M = (0.15, 0.3)
 #: Side lengths of a box, metres: each drawn uniformly from this range.
 BOX_SIDE_RANGE_M = (0.3, 1.0)
+#: Width of a vanished thing at the range of its sector's centre beam, metres (uniform).
+VANISHED_WIDTH_RANGE_M = (0.3, 1.5)
+#: How deep the beams of a vanished sector pass into what the map holds, metres (uniform).
+VANISHED_DEPTH_RANGE_M = (0.15, 0.6)
+#: Most vanished sectors per scan.
+MAX_VANISHED = 8
 #: Most obstacle slots of each kind per scan (the intersection loops run over slots).
 MAX_SLOTS = 16
 #: Attempts to place one obstacle before its slot is left empty.
@@ -82,6 +104,9 @@ class SensorEffects:
         obstacle_radius_m: obstacle centres lie within this distance of the sensor (metres).
         robot_radius_m: obstacles keep clear of a disc of this radius around the sensor:
             the distance between centres exceeds the obstacle's bounding radius plus this.
+        vanished_fraction: fraction of the scans in which mapped things are gone, in [0, 1]
+            (module docstring, step 0).
+        vanished_max: each such scan has ``1..vanished_max`` sectors that see through.
     """
 
     noise_sigma_m: float = 0.0
@@ -94,21 +119,29 @@ class SensorEffects:
     boxes_max: int = 2
     obstacle_radius_m: float = 3.0
     robot_radius_m: float = 0.3
+    vanished_fraction: float = 0.0
+    vanished_max: int = 2
 
     def __post_init__(self) -> None:
         for name in ("noise_sigma_m", "noise_sigma_rel", "quantization_m", "robot_radius_m"):
             _real(name, getattr(self, name), minimum=0.0)
-        for name in ("dropout_prob", "spurious_prob", "obstacle_fraction"):
+        for name in ("dropout_prob", "spurious_prob", "obstacle_fraction", "vanished_fraction"):
             v = _real(name, getattr(self, name), minimum=0.0)
             if v > 1.0:
                 raise UsageError(f"{name} must be a probability in [0, 1], got {v!r}")
         radius = _real("obstacle_radius_m", self.obstacle_radius_m, minimum=0.0)
         if radius <= 0:
             raise UsageError(f"obstacle_radius_m must be > 0, got {radius!r}")
-        for name in ("people_max", "boxes_max"):
+        for name, most in (
+            ("people_max", MAX_SLOTS),
+            ("boxes_max", MAX_SLOTS),
+            ("vanished_max", MAX_VANISHED),
+        ):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or not 0 <= int(v) <= MAX_SLOTS:
-                raise UsageError(f"{name} must be a whole number in 0..{MAX_SLOTS}, got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or not 0 <= int(v) <= most:
+                raise UsageError(f"{name} must be a whole number in 0..{most}, got {v!r}")
+        if self.vanished_fraction > 0 and self.vanished_max == 0:
+            raise UsageError("vanished_fraction > 0 needs vanished_max > 0")
         if self.obstacle_fraction > 0:
             if self.people_max == 0 and self.boxes_max == 0:
                 raise UsageError("obstacle_fraction > 0 needs people_max or boxes_max > 0")
@@ -128,12 +161,14 @@ class SensorEffects:
             and self.spurious_prob == 0
             and self.quantization_m == 0
             and self.obstacle_fraction == 0
+            and self.vanished_fraction == 0
         )
 
     def as_dict(self) -> dict[str, float | int]:
         """Every field as a plain ``float`` / ``int`` (JSON-ready)."""
         return {
-            k: (int(v) if k in ("people_max", "boxes_max") else float(v)) for k, v in asdict(self).items()
+            k: (int(v) if k in ("people_max", "boxes_max", "vanished_max") else float(v))
+            for k, v in asdict(self).items()
         }
 
     @classmethod
@@ -367,6 +402,7 @@ def apply_effects(
     *,
     range_min_m: float,
     range_max_m: float,
+    caster: Raycaster | None = None,
 ) -> NDArray[np.float32]:
     """New ``(N, B)`` float32 ranges with ``effects`` applied (order in the module docstring).
 
@@ -379,6 +415,8 @@ def apply_effects(
             that already honour them come back equal.
         rng: the only source of randomness; the same state gives the same output.
         range_min_m, range_max_m: the sensor's limits; readings outside become ``+inf``.
+        caster: a raycaster of ``m`` for the vanished structure (built here when needed and
+            not given).
 
     Raises:
         UsageError: inconsistent shapes, NaN ranges, or bad range limits.
@@ -404,6 +442,8 @@ def apply_effects(
         raise UsageError(f"effects must be a SensorEffects, got {type(effects).__name__}")
     if not isinstance(rng, np.random.Generator):
         raise UsageError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    if effects.vanished_fraction > 0:
+        r = _vanish(r, p, angles, m, effects, rng, hi, caster)
     if effects.obstacle_fraction > 0:
         obstacles = place_obstacles(p, m, effects, rng)
         r = np.minimum(r, obstacle_ranges(obstacles, p, angles))
@@ -427,12 +467,73 @@ def apply_effects(
     return r.astype(np.float32)
 
 
+def _vanish(
+    r: NDArray[np.float64],
+    p: NDArray[np.float64],
+    angles: NDArray[np.float64],
+    m: OccupancyMap,
+    effects: SensorEffects,
+    rng: np.random.Generator,
+    range_max_m: float,
+    caster: Raycaster | None,
+) -> NDArray[np.float64]:
+    """Step 0 of :func:`apply_effects`: sectors whose beams see through their first surface."""
+    n, b = r.shape
+    k = effects.vanished_max
+    # every draw has a shape fixed by (N, B, options): the same generator state, the same scans
+    chosen = np.asarray(rng.random(n) < effects.vanished_fraction)
+    count = np.asarray(rng.integers(1, k + 1, n))
+    centre = np.asarray(rng.integers(0, b, (n, k)))
+    width = rng.uniform(*VANISHED_WIDTH_RANGE_M, (n, k))
+    depth = rng.uniform(*VANISHED_DEPTH_RANGE_M, (n, k))
+    through = np.zeros((n, b), dtype=bool)
+    extra = np.zeros((n, b))
+    slot = np.arange(k)[None, :] < count[:, None]
+    rows = np.arange(n)[:, None]
+    r_c = r[rows, centre]  # (n, k) range of each sector's centre beam
+    active = chosen[:, None] & slot & np.isfinite(r_c) & (r_c > 0)
+    half = np.arctan2(0.5 * width, np.where(active, r_c, 1.0))  # angular half-width
+    for s in range(k):  # a few sectors per scan: a loop over slots, vectorized over scans and beams
+        d = np.abs(wrap_angle(angles[None, :] - angles[centre[:, s]][:, None]))
+        hit = active[:, s : s + 1] & (d <= half[:, s : s + 1]) & np.isfinite(r)
+        through |= hit
+        extra = np.where(hit, np.maximum(extra, depth[:, s : s + 1]), extra)
+    if not through.any():
+        return r
+    if caster is None:
+        from mapkit.scans.raycast import Raycaster
+
+        caster = Raycaster(m)
+    i, j = np.nonzero(through)
+    start = r[i, j] + extra[i, j]
+    heading = p[i, 2] + angles[j]
+    origins = np.stack(
+        [p[i, 0] + start * np.cos(heading), p[i, 1] + start * np.sin(heading), heading], axis=1
+    )
+    beyond = caster.cast(origins, np.zeros(1), max(range_max_m, 1e-3), threads=1)[:, 0].astype(np.float64)
+    out = r.copy()
+    out[i, j] = start + beyond  # +inf where nothing lies beyond within the range
+    return out
+
+
 def deployment_effects() -> SensorEffects:
     """The sensor effects a real recording is assumed to have where nothing else is known: 2 cm
     range noise, 2 % dropped beams, and unmapped people or a box in half of the scans. The
     localizer's confident rule is calibrated on scans with them
-    (:class:`mapkit.localize.calibrate.CalibrationOptions`), and the full-pose network trains
-    with them unless told otherwise (a network that never saw a dropped beam fails on them)."""
+    (:class:`mapkit.localize.calibrate.CalibrationOptions`); the full-pose network trains with
+    them and more (:func:`training_effects`)."""
     return SensorEffects(
         noise_sigma_m=0.02, dropout_prob=0.02, obstacle_fraction=0.5, people_max=3, boxes_max=1
     )
+
+
+def training_effects() -> SensorEffects:
+    """What the full-pose network trains with unless told otherwise: :func:`deployment_effects`
+    and vanished map structure in half of the scans (a network that never saw a dropped beam
+    fails on them, and one that never saw a beam pass where the map has a wall is misled by
+    the real scans' open doors and moved furniture). Not used for calibration: harder
+    synthetic scans make the confident rule stricter than the real scans need (Intel: 82 %
+    confident instead of 91 %, at the same precision)."""
+    import dataclasses
+
+    return dataclasses.replace(deployment_effects(), vanished_fraction=0.5)

@@ -163,6 +163,7 @@ class ScanMaker:
                 rng,
                 range_min_m=sc.range_min_m,
                 range_max_m=sc.range_max_m,
+                caster=self.caster,
             )
         return sc.encode_no_return(raw) if encode else raw
 
