@@ -120,7 +120,9 @@ def test_vanished_structure_on_stored_scans_only_lengthens_beams(ds_path: Path) 
     after = aug.apply(raw, poses, np.random.default_rng(0))
     both = np.isfinite(before) & np.isfinite(after)
     assert not (after[both] < before[both] - 1e-4).any()
-    assert (np.where(both, after - before, 0.0) > 0.1).any(axis=1).mean() > 0.5
+    longer = np.zeros(after.shape)
+    longer[both] = after[both] - before[both]
+    assert (longer > 0.1).any(axis=1).mean() > 0.5  # through what the map holds, in most scans
 
 
 def test_train_command_takes_the_augmentation_options(
