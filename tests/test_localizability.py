@@ -231,7 +231,11 @@ def test_the_command_predicts_along_a_route_and_at_a_recordings_poses(tmp_path: 
         and against["at_recording_poses"]["scans_compared"] == 16
     )
     assert (tmp_path / "e" / "against_recording.png").read_bytes()[:4] == b"\x89PNG"
-    # refused before any work, nothing written
+    # refused before any work, nothing written: a route through a wall, and bad combinations
+    wall = tmp_path / "wall.tum"
+    wall.write_text(tum_text(np.arange(2), np.array([[2.0, 2.5, 0.0], [0.25, 2.0, 0.0]])))
+    out = tmp_path / "w"
+    assert main([*base, "--poses", str(wall), "-o", str(out)]) == 2 and not out.exists()
     for extra in (["--poses", str(route), "--errors", str(errors)], ["--errors", str(route)],
                   ["--poses", str(errors)]):  # fmt: skip
         out = tmp_path / "x"

@@ -93,6 +93,7 @@ def _comparison_line(a: dict[str, Any]) -> str:
 
 
 def _cmd(args: argparse.Namespace) -> int:
+    import numpy as np
     from tqdm import tqdm
 
     from mapkit.errors import UsageError
@@ -143,6 +144,17 @@ def _cmd(args: argparse.Namespace) -> int:
     opts = LocalizabilityOptions(step_m=args.step, headings=args.headings, clearance_m=args.clearance,
                                  effects=effects, seed=args.seed)  # fmt: skip
     m = load_map(map_path)
+    if route is not None:  # a scan from inside a wall or off the map says nothing: refuse before the work
+        rows, cols = m.world_to_cell(route[:, :2])
+        inside = m.in_bounds(rows, cols)
+        free = np.zeros(route.shape[0], bool)
+        free[inside] = m.free_mask[rows[inside], cols[inside]]
+        if not free.all():
+            k = int(np.flatnonzero(~free)[0])
+            raise UsageError(
+                f"--poses {args.poses}: {int((~free).sum())} of its {route.shape[0]} poses are not in the map's "
+                f"free space (the first: pose {k + 1}, at x {route[k, 0]:.2f} m, y {route[k, 1]:.2f} m)"
+            )
     scanner = scanner_from_args(args)
     workers = choose_threads(args.threads)
     say(f"map     {map_path}: {m.grid.shape[1]} x {m.grid.shape[0]} cells of {m.resolution_m:g} m")
