@@ -62,6 +62,7 @@ from mapkit.errors import MapkitError, UsageError
 from mapkit.geometry import se2_compose, se2_inverse, wrap_angle
 from mapkit.localize.interface import Localizer
 from mapkit.localize.pipeline import workers_for
+from mapkit.localize.setup import ALL_METHODS
 from mapkit.occupancy.occmap import OccupancyMap, load_map
 from mapkit.progress import bar_to
 from mapkit.scans.scanner import ScannerModel
@@ -88,8 +89,9 @@ LATENCY_SCANS = 500
 CORRELATIVE_LATENCY_SCANS = 150
 #: The methods: the trained network (a full-pose proposer through the shared stages, or the
 #: paper's known-heading regression), global correlative matching in the map, and the hybrid
-#: (the network first, the correlative search for the scans it leaves unconfident).
-METHODS = ("net", "correlative", "hybrid")
+#: (the network first, the correlative search for the scans it leaves unconfident): the
+#: localizer's own list, one definition for ``mapkit localize`` and ``evaluate``.
+METHODS = ALL_METHODS
 
 
 class EvaluationError(MapkitError):

@@ -523,7 +523,7 @@ def test_method_choice_and_refusals(
         ([bag, "--model", "m.pt", "--surface", "centre"], "m.pt: no such checkpoint"),
         (
             [bag, "--method", "net,magic", "--map", mp],
-            "--method: magic is not one of net, correlative, hybrid",
+            "--method: magic is not one of correlative, net, hybrid",
         ),
         ([bag, "--method", "correlative,correlative", "--map", mp], "--method names a method twice"),
         ([bag, "--method", "hybrid", "--map", mp], "--method hybrid needs one"),
