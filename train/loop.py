@@ -26,7 +26,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, cast
@@ -169,6 +169,25 @@ def last_path(out_path: Path) -> Path:
 
 def history_path(out_path: Path) -> Path:
     return Path(out_path).with_suffix(".history.json")
+
+
+def write_epoch_files(
+    out_path: Path,
+    save: Callable[..., object],
+    state: dict[str, Any],
+    *,
+    is_best: bool,
+    train_config: dict[str, Any],
+    history: list[dict[str, Any]],
+) -> None:
+    """After an epoch: ``save(path, **state)`` to the best checkpoint (when ``is_best``) and to
+    the last one, and the history JSON beside them (each written atomically by its writer)."""
+    if is_best:
+        save(out_path, **state)
+    save(last_path(out_path), **state)
+    atomic_write_text(
+        history_path(out_path), json.dumps({"train_config": train_config, "epochs": history}, indent=1) + "\n"
+    )
 
 
 def lr_at(progress: float, config: TrainConfig) -> float:
@@ -587,12 +606,8 @@ def _train(
                     "processes": world,
                 },
             )
-            if is_best:
-                save_checkpoint(out_path, **common)
-            save_checkpoint(last_file, **common)
-            atomic_write_text(
-                hist_file, json.dumps({"train_config": cfg_dict, "epochs": history}, indent=1) + "\n"
-            )
+            write_epoch_files(out_path, save_checkpoint, common, is_best=is_best, train_config=cfg_dict,
+                              history=history)  # fmt: skip
             if show:
                 of = "" if cfg.epochs == UNLIMITED_EPOCHS else f"/{cfg.epochs}"
                 tqdm.write(

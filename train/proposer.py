@@ -30,7 +30,6 @@ Checkpoints are mapkit checkpoints (:mod:`mapkit.train.checkpoint`) with ``kind 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from dataclasses import dataclass
@@ -44,7 +43,6 @@ from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
 from mapkit.errors import DatasetError, UsageError
-from mapkit.fileio import atomic_write_text
 from mapkit.geometry import wrap_angle
 from mapkit.occupancy.occmap import OccupancyMap
 from mapkit.train.checkpoint import FORMAT, FORMAT_VERSION, CheckpointError, load_checkpoint
@@ -438,6 +436,7 @@ def train_proposer(
         last_path,
         lr_at,
         use_bf16,
+        write_epoch_files,
     )
 
     cfg: TrainConfig = config if config is not None else TrainConfig()
@@ -575,12 +574,8 @@ def train_proposer(
             epoch=epoch, best_val=best_median, history=history,
             extra={"train_seconds": time.perf_counter() - t0, "dataset_path": str(ds.path.resolve())},
         )  # fmt: skip
-        if is_best:
-            save_proposer(out_path, **common)
-        save_proposer(last_path(out_path), **common)
-        atomic_write_text(
-            history_path(out_path), json.dumps({"train_config": cfg_dict, "epochs": history}, indent=1) + "\n"
-        )
+        write_epoch_files(out_path, save_proposer, common, is_best=is_best, train_config=cfg_dict,
+                          history=history)  # fmt: skip
         if show:
             rec = "  ".join(f"@{k} {100 * record[f'val_recall_at_{k}']:.1f}%" for k in pc.recall_k
                             if f"val_recall_at_{k}" in record)  # fmt: skip
