@@ -413,7 +413,6 @@ def compare_with_errors(
     pred_wrong_scan = res.figures["wrong"][i]
     pred_err_scan = res.figures["error_m"][i]
     size = float(region_m) if region_m is not None else res.step_m
-    keys = np.floor(gt_xy_m[has] / size).astype(np.int64)
     base: dict[str, Any] = {
         "region_m": size,
         "scans_compared": int(has.sum()),
@@ -423,10 +422,9 @@ def compare_with_errors(
     bad_scan = pred_wrong_scan >= BAD_SHARE
     base["scans_where_predicted_bad"] = float(bad_scan.mean()) if bad_scan.size else None
     base["real_misses_where_predicted_bad"] = float(bad_scan[wrong].mean()) if wrong.any() else None
-    if keys.shape[0] == 0:
+    if not has.any():
         return {"cells": 0, **base, "note": "no real scan lies where the prediction is"}
-    _, inv, counts_all = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.ravel()
+    _, inv, counts_all = _regions(gt_xy_m[has], size)
     keep = np.flatnonzero(counts_all >= min_scans)
     if keep.size < 3:
         return {"cells": int(keep.size), **base, "note": "too few regions hold real scans to correlate"}
@@ -529,20 +527,27 @@ def localizability_png(res: Localizability, m: OccupancyMap, *, title: str = "")
     return buf.getvalue()
 
 
+def _regions(
+    xy_m: NDArray[np.float64], region_m: float
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+    """The square regions of ``region_m`` that ``(N, 2)`` finite positions lie in: ``(R, 2)``
+    integer region keys, ``(N,)`` each position's region, ``(R,)`` positions per region."""
+    keys = np.floor(xy_m / region_m).astype(np.int64).reshape(-1, 2)
+    uniq, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    return uniq.astype(np.int64), inv.ravel().astype(np.int64), counts.astype(np.int64)
+
+
 def region_shares(
-    xy_m: NDArray[np.float64], values: NDArray[np.float64], region_m: float, *, min_count: int = 1
+    xy_m: NDArray[np.float64], values: NDArray[np.float64], region_m: float
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
     """Mean of ``(N,)`` values per square region of ``region_m``: ``(R, 2)`` region centres,
-    ``(R,)`` means, ``(R,)`` counts (regions with at least ``min_count`` values)."""
+    ``(R,)`` means, ``(R,)`` counts (positions that are not finite are left out)."""
     ok = np.isfinite(xy_m).all(axis=1)
-    keys = np.floor(xy_m[ok] / region_m).astype(np.int64)
-    if keys.shape[0] == 0:
+    if not ok.any():
         return np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.int64)
-    uniq, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    means = np.bincount(inv.ravel(), np.asarray(values, np.float64)[ok]) / counts
-    sel = counts >= min_count
-    centres = (uniq[sel] + 0.5) * region_m
-    return centres.astype(np.float64), means[sel].astype(np.float64), counts[sel].astype(np.int64)
+    uniq, inv, counts = _regions(xy_m[ok], region_m)
+    means = np.bincount(inv, np.asarray(values, np.float64)[ok]) / counts
+    return ((uniq + 0.5) * region_m).astype(np.float64), means.astype(np.float64), counts
 
 
 def against_recording_png(
