@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from mapkit.errors import UsageError
+from mapkit.evaluate.metrics import pose_success_mask
 
 __all__ = ["COMPARISON_JSON", "Comparison", "compare_methods"]
 
@@ -201,9 +202,7 @@ def compare_methods(
             elif stamps != stamps_ref:
                 raise UsageError(f"method {name} read other scans than {methods[0]}")  # cannot happen
             errors[name] = err_m[evaluated]
-            with np.errstate(invalid="ignore"):
-                good = (err_m <= 0.25) & (np.abs(err_deg) <= 5.0)
-            ok[name] = good[evaluated]
+            ok[name] = pose_success_mask(err_m, err_deg)[evaluated]
         base = figures.get("correlative", {}).get("latency_median_ms")
         for f in figures.values():
             lat = f.get("latency_median_ms")
