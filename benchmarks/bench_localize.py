@@ -225,18 +225,17 @@ def _train_full_pose(m_yaml: Path, scanner: Any, out_dir: Path, minutes: float, 
 
 def _proposal_recall(model: Path, bag: Path, errors_csv: Path) -> dict[str, float]:
     """Share of the real scans whose ground truth lies within reach of one of the first K proposals."""
-    import csv
-
+    from mapkit.evaluate.report import read_errors_csv
     from mapkit.recordings.laserscans import read_scans
     from mapkit.train.infer import NetProposer
     from mapkit.train.proposer import proposal_recall
 
     scans = read_scans(bag)
-    with errors_csv.open() as f:
-        rows = [r for r in csv.DictReader(f) if r["gt_x_m"]]
+    table = read_errors_csv(errors_csv)
+    with_gt = np.isfinite(table.gt_poses[:, 0])
     at = {int(s): i for i, s in enumerate(scans.stamp_ns)}
-    idx = [at[int(r["stamp_ns"])] for r in rows]
-    gt = np.array([[float(r["gt_x_m"]), float(r["gt_y_m"]), float(r["gt_yaw_rad"])] for r in rows])
+    idx = [at[int(s)] for s in table.stamp_ns[with_gt]]
+    gt = table.gt_poses[with_gt]
     _, cand = NetProposer(model, scans.scanner, k=16, min_ratio=0.0).proposals(scans.ranges_m[idx])
     rec = proposal_recall(cand, gt, (1, 4, 16), xy_m=REACH_XY_M, yaw_rad=math.radians(REACH_YAW_DEG))
     return {f"K={k}": v for k, v in rec.items()}

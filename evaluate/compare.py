@@ -16,7 +16,6 @@ The whole directory is written atomically: a failure in any method leaves nothin
 
 from __future__ import annotations
 
-import csv
 import io
 import json
 import math
@@ -30,6 +29,7 @@ import numpy as np
 
 from mapkit.errors import UsageError
 from mapkit.evaluate.metrics import pose_success_mask
+from mapkit.evaluate.report import read_errors_csv
 
 __all__ = ["COMPARISON_JSON", "Comparison", "compare_methods"]
 
@@ -46,18 +46,6 @@ class Comparison:
     out_dir: Path
     figures: dict[str, dict[str, Any]]
     text: str
-
-
-def _errors(path: Path) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
-    """``(stamps, position error m, heading error deg, evaluated)`` from a report's errors.csv."""
-    with path.open(newline="") as f:
-        rows = list(csv.DictReader(f))
-
-    def col(name: str) -> np.ndarray:
-        return np.array([float(r[name]) if r[name] else math.nan for r in rows])
-
-    evaluated = np.array([not r["skip_reason"] for r in rows])
-    return [r["stamp_ns"] for r in rows], col("error_m"), col("heading_error_deg"), evaluated
 
 
 def _figures(summary: dict[str, Any]) -> dict[str, Any]:
@@ -182,7 +170,7 @@ def compare_methods(
     figures: dict[str, dict[str, Any]] = {}
     errors: dict[str, np.ndarray] = {}
     ok: dict[str, np.ndarray] = {}
-    stamps_ref: list[str] | None = None
+    stamps_ref: np.ndarray | None = None
     lines: list[str] = []
     with atomic_directory(out, force=force) as tmp:
         for name in methods:
@@ -196,13 +184,14 @@ def compare_methods(
             )
             summary = json.loads((tmp / name / "summary.json").read_text())
             figures[name] = _figures(summary)
-            stamps, err_m, err_deg, evaluated = _errors(tmp / name / "errors.csv")
+            per_scan = read_errors_csv(tmp / name / "errors.csv")
             if stamps_ref is None:
-                stamps_ref = stamps
-            elif stamps != stamps_ref:
+                stamps_ref = per_scan.stamp_ns
+            elif not np.array_equal(per_scan.stamp_ns, stamps_ref):
                 raise UsageError(f"method {name} read other scans than {methods[0]}")  # cannot happen
-            errors[name] = err_m[evaluated]
-            ok[name] = pose_success_mask(err_m, err_deg)[evaluated]
+            evaluated = ~per_scan.skipped
+            errors[name] = per_scan.error_m[evaluated]
+            ok[name] = pose_success_mask(per_scan.error_m, per_scan.heading_error_deg)[evaluated]
         base = figures.get("correlative", {}).get("latency_median_ms")
         for f in figures.values():
             lat = f.get("latency_median_ms")

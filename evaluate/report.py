@@ -73,11 +73,13 @@ from mapkit.scans.scanner import ScannerModel
 __all__ = [
     "CSV_COLUMNS",
     "PICTURES",
+    "ErrorsTable",
     "Report",
     "ReportSources",
     "errors_csv_text",
     "format_summary",
     "index_html",
+    "read_errors_csv",
     "sha256_path",
     "summary_dict",
     "write_report",
@@ -105,6 +107,59 @@ CSV_COLUMNS: tuple[str, ...] = (
     "not_localized_reason",
     "skip_reason",
 )
+
+
+@dataclass(frozen=True)
+class ErrorsTable:
+    """An errors.csv read back (:func:`read_errors_csv`), one entry per row, NaN where a field
+    is empty.
+
+    Attributes:
+        stamp_ns: ``(N,)`` int64 scan stamps.
+        gt_poses: ``(N, 3)`` ground-truth base poses ``[x_m, y_m, yaw_rad]``.
+        error_m, heading_error_deg: ``(N,)`` errors (NaN: not localized, skipped).
+        skipped: ``(N,)`` rows with a skip reason (False where the file has no such column).
+    """
+
+    stamp_ns: NDArray[np.int64]
+    gt_poses: NDArray[np.float64]
+    error_m: NDArray[np.float64]
+    heading_error_deg: NDArray[np.float64]
+    skipped: NDArray[np.bool_]
+
+
+def read_errors_csv(path: str | Path) -> ErrorsTable:
+    """Read the per-scan columns of an errors.csv (:func:`errors_csv_text`) that other tools use.
+
+    Raises:
+        UsageError: no such file, or not an errors.csv (a needed column missing, a field that
+            is not a number).
+    """
+    import csv
+
+    p = Path(path)
+    if not p.is_file():
+        raise UsageError(f"{p}: no such file (evaluate's errors.csv)")
+    need = ("stamp_ns", "gt_x_m", "gt_y_m", "gt_yaw_rad", "error_m", "heading_error_deg")
+    try:
+        with p.open(newline="") as f:
+            reader = csv.DictReader(f)
+            if not set(need) <= set(reader.fieldnames or ()):
+                raise UsageError(f"{p}: not an errors.csv of evaluate (no {', '.join(need)})")
+            rows = list(reader)
+
+        def col(name: str) -> NDArray[np.float64]:
+            return np.array([float(r[name]) if r[name] else math.nan for r in rows], dtype=np.float64)
+
+        return ErrorsTable(
+            stamp_ns=np.array([int(r["stamp_ns"]) for r in rows], dtype=np.int64),
+            gt_poses=np.stack([col("gt_x_m"), col("gt_y_m"), col("gt_yaw_rad")], axis=1).reshape(-1, 3),
+            error_m=col("error_m"),
+            heading_error_deg=col("heading_error_deg"),
+            skipped=np.array([bool(r.get("skip_reason")) for r in rows], dtype=bool),
+        )
+    except (ValueError, UnicodeDecodeError, csv.Error) as e:
+        raise UsageError(f"{p}: not an errors.csv of evaluate ({e})") from None
 
 
 # =========================================================================== inputs and result

@@ -41,36 +41,16 @@ AGAINST_PNG = "against_recording.png"
 def _read_errors(path: Path) -> tuple[Any, Any, Any]:
     """evaluate's errors.csv -> ``(N, 3)`` ground-truth poses, ``(N,)`` position and heading
     errors (NaN: not localized), for the rows with a ground truth."""
-    import csv
-
     import numpy as np
 
     from mapkit.errors import UsageError
+    from mapkit.evaluate.report import read_errors_csv
 
-    if not path.is_file():
-        raise UsageError(f"--errors {path}: no such file (evaluate's errors.csv)")
-    need = ("gt_x_m", "gt_y_m", "gt_yaw_rad", "error_m", "heading_error_deg")
-    try:
-        with path.open(newline="") as f:
-            reader = csv.DictReader(f)
-            if not set(need) <= set(reader.fieldnames or ()):
-                raise UsageError(f"--errors {path}: not an errors.csv of evaluate (no {', '.join(need)})")
-            rows = [r for r in reader if r.get("gt_x_m")]
-
-        def num(v: str | None) -> float:
-            return float(v) if v else float("nan")
-
-        gt = np.array([[num(r["gt_x_m"]), num(r["gt_y_m"]), num(r["gt_yaw_rad"])] for r in rows]).reshape(
-            -1, 3
-        )
-        err = np.array([num(r["error_m"]) for r in rows])
-        head = np.array([num(r["heading_error_deg"]) for r in rows])
-    except (ValueError, UnicodeDecodeError, csv.Error) as e:
-        raise UsageError(f"--errors {path}: not an errors.csv of evaluate ({e})") from None
-    keep = np.isfinite(gt).all(axis=1)
+    t = read_errors_csv(path)
+    keep = np.isfinite(t.gt_poses).all(axis=1)
     if not keep.any():
         raise UsageError(f"--errors {path}: no scan with a ground-truth pose")
-    return gt[keep], err[keep], head[keep]
+    return t.gt_poses[keep], t.error_m[keep], t.heading_error_deg[keep]
 
 
 def _comparison_line(a: dict[str, Any]) -> str:
