@@ -13,6 +13,18 @@ Layout (all arrays are ``.npy`` files, loadable with ``np.load(path, mmap_mode="
       region.npy         (H, W) bool      only when sampling was restricted to a region: the allowed
                                           cells (training's fresh poses sample the same region)
 
+A **labelled real dataset** (``mapkit label``, :mod:`mapkit.localize.label`) has the same
+layout and meta keys: ``ranges.npy`` holds recorded scans (no return always ``+inf``, the
+range limits applied as synth applies them), ``poses.npy`` the confident fixes of
+``mapkit localize``'s correlative method, ``options.heading_resolved`` is ``"uniform"``, and
+``meta.json`` adds a ``"real"`` record (the bag, topic, window, counts, calibration). It
+also holds three optional arrays, which :func:`open_dataset` loads when present (``None``
+otherwise; a synthetic dataset has none of them)::
+
+      stamps_ns.npy      (N,)   int64     when each scan was taken (integer nanoseconds)
+      scores.npy         (N,)   float32   the fix's score (the share of beams the map explains)
+      scan_ids.npy       (N,)   uint64    each scan's identity (:func:`mapkit.scans.scanids.scan_ids`)
+
 The scan of sample ``i`` was taken from ``T_map_laser = T_map_base[i] * T_base_laser``.
 The directory is built under a temporary name and renamed when complete (see
 :func:`mapkit.fileio.atomic_directory`), so a directory with ``meta.json`` is complete.
@@ -30,11 +42,17 @@ from numpy.typing import NDArray
 
 from mapkit.errors import DatasetError
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "Dataset", "open_dataset"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "OPTIONAL_ARRAYS", "Dataset", "open_dataset"]
 
 FORMAT = "mapkit-dataset"
 FORMAT_VERSION = 1
 ARRAYS = ("ranges.npy", "poses.npy", "split.npy", "split_spatial.npy")
+#: Optional arrays (a labelled real dataset has them) and the dtype each must have.
+OPTIONAL_ARRAYS: dict[str, type[np.generic]] = {
+    "stamps_ns.npy": np.int64,
+    "scores.npy": np.float32,
+    "scan_ids.npy": np.uint64,
+}
 
 
 @dataclass(frozen=True)
@@ -47,6 +65,14 @@ class Dataset:
     split: NDArray[np.uint8]  # (N,) random split, 0 train / 1 val
     split_spatial: NDArray[np.uint8]  # (N,) spatially disjoint split
     meta: dict[str, Any]
+    stamps_ns: NDArray[np.int64] | None = None  # (N,) a labelled real dataset's scan stamps
+    scores: NDArray[np.float32] | None = None  # (N,) its fixes' scores
+    scan_ids: NDArray[np.uint64] | None = None  # (N,) its scans' identities (mapkit.scans.scanids)
+
+    @property
+    def is_real(self) -> bool:
+        """Recorded scans labelled by ``mapkit label`` (``meta.json`` has a ``"real"`` record)."""
+        return isinstance(self.meta.get("real"), dict)
 
     @property
     def n(self) -> int:
@@ -114,6 +140,19 @@ def open_dataset(path: str | Path) -> Dataset:
             raise DatasetError(f"{d}: {name} must have shape ({n},), got {arrays[name].shape}")
     if len(meta.get("scanner", {}).get("angles_rad", [])) != ranges.shape[1]:
         raise DatasetError(f"{d}: meta.json's scanner has not {ranges.shape[1]} beam angles")
+    optional: dict[str, Any] = {}
+    for name, dtype in OPTIONAL_ARRAYS.items():
+        p = d / name
+        if not p.exists():
+            optional[name] = None
+            continue
+        try:
+            a = np.load(p, mmap_mode="r", allow_pickle=False)
+        except (OSError, ValueError) as err:
+            raise DatasetError(f"{p}: cannot load: {err}") from err
+        if a.shape != (n,) or a.dtype != dtype:
+            raise DatasetError(f"{d}: {name} must be ({n},) {np.dtype(dtype).name}, got {a.shape} {a.dtype}")
+        optional[name] = a
     return Dataset(
         path=d,
         ranges_m=ranges,
@@ -121,4 +160,7 @@ def open_dataset(path: str | Path) -> Dataset:
         split=arrays["split.npy"],
         split_spatial=arrays["split_spatial.npy"],
         meta=meta,
+        stamps_ns=optional["stamps_ns.npy"],
+        scores=optional["scores.npy"],
+        scan_ids=optional["scan_ids.npy"],
     )

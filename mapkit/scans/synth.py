@@ -36,7 +36,16 @@ from mapkit.scans.raycast import Raycaster
 from mapkit.scans.sampling import sample_poses, split_random, split_spatial
 from mapkit.scans.scanner import ScannerModel
 
-__all__ = ["CHUNK_SCANS", "ScanMaker", "SynthOptions", "SynthResult", "grid_sha256", "synthesize"]
+__all__ = [
+    "CHUNK_SCANS",
+    "ScanMaker",
+    "SynthOptions",
+    "SynthResult",
+    "dataset_meta",
+    "grid_sha256",
+    "map_record",
+    "synthesize",
+]
 
 #: Scans raycast and written per chunk (about 6 M rays at 360 beams).
 CHUNK_SCANS = 16384
@@ -216,7 +225,10 @@ def synthesize(
     maker = ScanMaker(m, scanner, opts.effects, unknown=opts.unknown, threads=threads)
     beams = maker.angles_rad.size
     T_base_laser = scanner.T_base_laser.as_array()
-    meta = _meta(m, scanner, opts, heading, n, split, split_sp)
+    meta = dataset_meta(
+        m, scanner, {**opts.as_dict(), "heading_resolved": heading}, split, split_sp,
+        seed=opts.seed, block_m=opts.split_block_m,
+    )  # fmt: skip
     with atomic_directory(Path(out_dir), force=force) as tmp:
         ranges = np.lib.format.open_memmap(tmp / "ranges.npy", mode="w+", dtype=np.float32, shape=(n, beams))
         for chunk, start in enumerate(range(0, n, CHUNK_SCANS)):
@@ -248,16 +260,46 @@ def synthesize(
     )
 
 
-def _meta(
+def dataset_meta(
     m: OccupancyMap,
     scanner: ScannerModel,
-    opts: SynthOptions,
-    heading: str,
-    n: int,
+    options: dict[str, Any],
     split: NDArray[np.uint8],
     split_sp: NDArray[np.uint8],
+    *,
+    seed: int,
+    block_m: float,
 ) -> dict[str, Any]:
-    map_info: dict[str, Any] = {
+    """A dataset's ``meta.json`` (:mod:`mapkit.scans.dataset`): format, scanner, map, the
+    ``options`` that made it (with ``heading_resolved``), seed and split counts; ``synthesize``
+    and ``mapkit label`` (:mod:`mapkit.localize.label`) both write it."""
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "tool": f"mapkit {__version__}",
+        "n": int(split.shape[0]),
+        "beams": scanner.beam_count,
+        "scanner": scanner.as_dict(),
+        "map": map_record(m),
+        "options": options,
+        "seed": seed,
+        "splits": {
+            "split.npy": {"kind": "random", "train": int((split == 0).sum()), "val": int((split == 1).sum())},
+            "split_spatial.npy": {
+                "kind": "spatial",
+                "block_m": block_m,
+                "train": int((split_sp == 0).sum()),
+                "val": int((split_sp == 1).sum()),
+            },
+        },
+        "frames": "poses.npy holds T_map_base; each scan was taken from T_map_base * scanner.T_base_laser",
+    }
+
+
+def map_record(m: OccupancyMap) -> dict[str, Any]:
+    """A dataset's ``meta["map"]``: the map file, size, resolution, origin and checksums
+    (``grid_sha256`` is what training and labelled datasets are checked against)."""
+    info: dict[str, Any] = {
         "path": str(m.source_path.resolve()) if m.source_path else None,
         "size_px": [m.width_px, m.height_px],
         "resolution_m": m.resolution_m,
@@ -265,31 +307,11 @@ def _meta(
         "grid_sha256": grid_sha256(m),
     }
     if m.source_path is not None:
-        map_info["yaml_sha256"] = sha256_file(m.source_path)
-        map_info["image_sha256"] = sha256_file(image_path_of(m.source_path))
+        info["yaml_sha256"] = sha256_file(m.source_path)
+        info["image_sha256"] = sha256_file(image_path_of(m.source_path))
     if "T_clean_source" in m.mapkit_meta:
-        map_info["T_clean_source"] = list(m.mapkit_meta["T_clean_source"])
-    return {
-        "format": FORMAT,
-        "format_version": FORMAT_VERSION,
-        "tool": f"mapkit {__version__}",
-        "n": n,
-        "beams": scanner.beam_count,
-        "scanner": scanner.as_dict(),
-        "map": map_info,
-        "options": {**opts.as_dict(), "heading_resolved": heading},
-        "seed": opts.seed,
-        "splits": {
-            "split.npy": {"kind": "random", "train": int((split == 0).sum()), "val": int((split == 1).sum())},
-            "split_spatial.npy": {
-                "kind": "spatial",
-                "block_m": opts.split_block_m,
-                "train": int((split_sp == 0).sum()),
-                "val": int((split_sp == 1).sum()),
-            },
-        },
-        "frames": "poses.npy holds T_map_base; each scan was taken from T_map_base * scanner.T_base_laser",
-    }
+        info["T_clean_source"] = list(m.mapkit_meta["T_clean_source"])
+    return info
 
 
 def grid_sha256(m: OccupancyMap) -> str:
