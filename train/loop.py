@@ -92,6 +92,9 @@ class TrainConfig:
     augment: SensorEffects = field(default_factory=SensorEffects)  # sensor effects applied to every
     # training batch on the fly (noise, dropouts, unmapped people...; see mapkit.train.augment)
     fresh_poses: bool = False  # new training poses every epoch, raycast in the dataset's map
+    real: tuple[str, ...] = ()  # labelled real datasets (mapkit label) mixed into the full-pose
+    # model's batches (mapkit.train.real); empty: synthetic scans only
+    real_ratio: float = 0.25  # the share of each batch drawn from the real scans, in [0, 1)
 
     @classmethod
     def preset_config(cls, name: str, **overrides: Any) -> TrainConfig:
@@ -137,6 +140,10 @@ class TrainConfig:
             raise UsageError(f"device must be auto, cpu or cuda, got {self.device!r}")
         if self.heading not in ("auto", "known", "estimate"):
             raise UsageError(f"heading must be auto, known or estimate, got {self.heading!r}")
+        if not (isinstance(self.real_ratio, (int, float)) and 0.0 <= self.real_ratio < 1.0):
+            raise UsageError(f"--real-ratio must be a share in [0, 1), got {self.real_ratio!r}")
+        if isinstance(self.real, str) or not all(isinstance(p, str) and p for p in self.real):
+            raise UsageError(f"real must be a tuple of dataset paths, got {self.real!r}")
 
     def model_config(self, ring_beams: int) -> ModelConfig:
         """The network: ``arch`` with ``in_channels``, ``filters`` and ``blocks_per_stage``."""
@@ -365,6 +372,11 @@ def train(
                 progress=progress,
             ),
         )
+    if cfg.real:
+        raise UsageError(
+            "--real is for the full-pose model (a mapkit synth --heading uniform dataset); the "
+            "known-heading model trains on synthetic scans only"
+        )
     cfg = dataclasses.replace(cfg, heading="known")
     dist_info = _dist_from_env(cfg.device)
     try:
@@ -413,6 +425,8 @@ def _config_fields(d: dict[str, Any]) -> dict[str, Any]:
     out = {k: v for k, v in d.items() if k in known}
     if "filters" in out:
         out["filters"] = tuple(out["filters"])
+    if "real" in out:
+        out["real"] = tuple(str(p) for p in out["real"])
     if isinstance(out.get("augment"), dict):
         out["augment"] = SensorEffects.from_dict(out["augment"])
     return out

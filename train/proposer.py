@@ -304,8 +304,13 @@ def save_proposer(
     best_val: float,
     history: list[dict[str, Any]],
     extra: dict[str, Any] | None = None,
+    real_scans: list[dict[str, Any]] | None = None,
 ) -> Path:
-    """Write a proposer checkpoint atomically (a mapkit checkpoint with ``kind: proposer``)."""
+    """Write a proposer checkpoint atomically (a mapkit checkpoint with ``kind: proposer``).
+
+    ``real_scans`` (``checkpoint["real_scans"]``, empty for a model trained on synthetic scans
+    only): the labelled real scans it trained on, one record per dataset
+    (:meth:`mapkit.train.real.RealScans.record`)."""
     from mapkit.train.checkpoint import _plain, write_checkpoint_doc
 
     doc: dict[str, Any] = {
@@ -325,6 +330,7 @@ def save_proposer(
         "best_val_m": float(best_val),
         "history": _plain(history),
         "extra": _plain(extra or {}),
+        "real_scans": _plain(real_scans or []),
     }
     return write_checkpoint_doc(path, doc)
 
@@ -419,6 +425,18 @@ def train_proposer(
     shape the body). Writes ``out_path`` (the best epoch by top-1 recall), ``<out>.last.pt``
     and ``<out>.history.json``; returns a :class:`~mapkit.train.loop.TrainResult` whose
     ``best_val_m`` is the best validation top-1 median position error.
+
+    **Real scans** (``config.real``: labelled datasets of ``mapkit label``, checked against
+    this dataset's map and scanner before any training, :mod:`mapkit.train.real`): a share
+    ``config.real_ratio`` of every batch is drawn from their training split, with dropped
+    beams as their only augmentation; an epoch still passes once over the synthetic training
+    scans, so it holds ``1 / (1 - real_ratio)`` times as many steps. Each epoch's record adds
+    the recall on their validation split (``real_val_recall_at_K``, ``real_val_top1_median_m``,
+    ``real_val_scans``). The **best epoch stays chosen on the synthetic validation** (K = 1):
+    the real validation scans are the confident ones only (the places the correlative search
+    already finds), drawn at random from the same drive as the training ones (neighbours in
+    time look alike), and few; the synthetic ones cover the whole map. The checkpoint records
+    the real training scans used (``checkpoint["real_scans"]``).
     """
     from tqdm import tqdm
 
@@ -473,6 +491,11 @@ def train_proposer(
         from mapkit.scans.effects import training_effects
 
         cfg = dataclasses.replace(cfg, augment=training_effects())
+    real = None
+    if cfg.real:  # refused before any training: not labelled, another map, another scanner
+        from mapkit.train.real import RealScans
+
+        real = RealScans.open(cfg.real, ds, dropout_prob=cfg.augment.dropout_prob)
     aug = Augmenter.for_dataset(ds, cfg.augment, fresh=cfg.fresh_poses, split=cfg.split)
 
     def stored(
@@ -486,7 +509,12 @@ def train_proposer(
 
     val_ranges, val_poses = stored(val_rows, np.random.default_rng([cfg.seed, 99]))
 
-    steps_per_epoch = max(1, train_rows.size // cfg.batch_size)
+    n_real = real.per_batch(cfg.batch_size, cfg.real_ratio) if real is not None else 0
+    n_syn = cfg.batch_size - n_real  # synthetic scans per batch
+    real_cls, real_off = grid.encode(real.poses if real is not None else np.zeros((0, 3)))
+    real_idx = np.zeros(0, dtype=np.int64)  # this epoch's stream of real training scans
+    real_ranges = np.zeros((0, ds.beams), dtype=np.float32)  # and those scans, augmented
+    steps_per_epoch = max(1, train_rows.size // n_syn)
     total_steps = steps_per_epoch * cfg.epochs
     budget_s = cfg.time_budget_min * 60.0 if cfg.time_budget_min is not None else None
     cfg_dict = {**dataclasses.asdict(cfg), "proposer": dataclasses.asdict(pc)}
@@ -504,6 +532,9 @@ def train_proposer(
             ranges, poses = stored(train_rows, np.random.default_rng([cfg.seed, epoch, 2]))
         order = rng.permutation(ranges.shape[0])
         cls_all, off_all = grid.encode(poses)
+        if real is not None and n_real:  # this epoch's real scans: shuffled passes, fresh dropouts
+            real_idx = real.stream(steps_per_epoch * n_real, np.random.default_rng([cfg.seed, epoch, 3]))
+            real_ranges = real.augmented(real_idx, np.random.default_rng([cfg.seed, epoch, 4]))
         net.train()
         loss_sum = ce_sum = 0.0
         nb = 0
@@ -515,10 +546,19 @@ def train_proposer(
             unit="batch", disable=not show, leave=False,
         )  # fmt: skip
         for b in bar:
-            idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
+            idx = order[b * n_syn : (b + 1) * n_syn]
             idx = idx[cls_all[idx] >= 0]
-            if idx.size < 2:
+            batch_r, batch_c, batch_o = ranges[idx], cls_all[idx], off_all[idx]
+            j = np.arange(b * n_real, (b + 1) * n_real)
+            if real is not None and n_real:
+                j = j[real_cls[real_idx[j]] >= 0]
+                batch_r = np.concatenate([batch_r, real_ranges[j]])
+                batch_c = np.concatenate([batch_c, real_cls[real_idx[j]]])
+                batch_o = np.concatenate([batch_o, real_off[real_idx[j]]])
+            if batch_c.size < 2:
                 continue
+            if real is not None and n_real:
+                real.mark_used(real_idx[j])
             prog = step / max(total_steps, 1)
             now = time.perf_counter() - t0
             if budget_s is not None:
@@ -526,10 +566,10 @@ def train_proposer(
             for o in (opt, opt_sparse):
                 for group in o.param_groups:
                     group["lr"] = lr_at(min(prog, 1.0), cfg)
-            x = torch.from_numpy(preprocess_ranges(ranges[idx], spec)).to(device)
-            y = torch.from_numpy(cls_all[idx]).to(device)
+            x = torch.from_numpy(preprocess_ranges(batch_r, spec)).to(device)
+            y = torch.from_numpy(batch_c).to(device)
             cell_y = torch.div(y, grid.headings, rounding_mode="floor")
-            t_off = torch.from_numpy(off_all[idx]).to(device)
+            t_off = torch.from_numpy(batch_o).to(device)
             with autocast(device, bf16):
                 logits, feat = net(x)
             ce = F.cross_entropy(logits, cell_y, label_smoothing=pc.label_smoothing)
@@ -547,7 +587,7 @@ def train_proposer(
             ce_sum += float(ce.detach())
             nb += 1
             step += 1
-            samples += int(idx.size)
+            samples += int(batch_c.size)
             if nb % 20 == 0:
                 bar.set_postfix(loss=f"{loss_sum / nb:.3f}")
             if budget_s is not None and now >= budget_s:
@@ -561,9 +601,15 @@ def train_proposer(
             "train_ce": ce_sum / max(nb, 1),
             "lr": opt.param_groups[0]["lr"],
             **_validate(net, spec, val_ranges, val_poses, device, pc.recall_k),
-            "epoch_s": time.perf_counter() - t_epoch,
-            "elapsed_s": time.perf_counter() - t0,
         }
+        if real is not None:
+            record["real_train_scans_used"] = int(real.used.sum())
+            record["real_val_scans"] = real.n_val
+            if real.n_val:
+                rv = _validate(net, spec, real.val_ranges_m, real.val_poses, device, pc.recall_k)
+                record.update({f"real_{k}": v for k, v in rv.items()})
+        record["epoch_s"] = time.perf_counter() - t_epoch
+        record["elapsed_s"] = time.perf_counter() - t0
         history.append(record)
         score = record.get(f"val_recall_at_{pc.recall_k[0]}", 0.0)
         is_best = score > best
@@ -572,16 +618,22 @@ def train_proposer(
         common: dict[str, Any] = dict(
             net=net, optimizer=opt, input_spec=spec, train_config=cfg_dict, dataset_meta=ds.meta,
             epoch=epoch, best_val=best_median, history=history,
-            extra={"train_seconds": time.perf_counter() - t0, "dataset_path": str(ds.path.resolve())},
+            extra={"train_seconds": time.perf_counter() - t0, "dataset_path": str(ds.path.resolve()),
+                   "real_datasets": [str(d.path.resolve()) for d in (real.datasets if real else [])]},
+            real_scans=real.record() if real is not None else [],
         )  # fmt: skip
         write_epoch_files(out_path, save_proposer, common, is_best=is_best, train_config=cfg_dict,
                           history=history)  # fmt: skip
         if show:
             rec = "  ".join(f"@{k} {100 * record[f'val_recall_at_{k}']:.1f}%" for k in pc.recall_k
                             if f"val_recall_at_{k}" in record)  # fmt: skip
+            real_rec = "  ".join(f"@{k} {100 * record[f'real_val_recall_at_{k}']:.1f}%" for k in pc.recall_k
+                                 if f"real_val_recall_at_{k}" in record)  # fmt: skip
             tqdm.write(
                 f"epoch {epoch}  loss {record['train_loss']:.3f}  proposals within reach {rec}  "
-                f"top-1 median {100 * record['val_top1_median_m']:.1f} cm" + ("  (best)" if is_best else "")
+                f"top-1 median {100 * record['val_top1_median_m']:.1f} cm"
+                + (f"  real {real_rec}" if real_rec else "")
+                + ("  (best)" if is_best else "")
             )
         if stopped != "epochs":
             break

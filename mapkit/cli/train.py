@@ -38,6 +38,16 @@ def int_tuple(text: str) -> tuple[int, ...]:
         ) from None
 
 
+def _ratio(text: str) -> float:
+    """argparse type: a share in [0, 1) (``--real-ratio``)."""
+    v = fraction(text)
+    if v >= 1.0:
+        raise argparse.ArgumentTypeError(
+            f"must be a number in [0, 1) (a batch keeps some synthetic scans), got {text!r}"
+        )
+    return v
+
+
 def _train_effects(args: argparse.Namespace) -> SensorEffects | None:
     """The on-the-fly sensor effects of ``mapkit train`` (None: the preset's, i.e. none)."""
     from mapkit.scans.effects import SensorEffects
@@ -87,6 +97,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         fresh_poses=True if args.fresh_poses else None,
         augment=_train_effects(args),
         heading=args.heading,
+        real=tuple(str(p) for p in args.real) if args.real else None,
+        real_ratio=args.real_ratio,
     )
     ckpt = None
     if args.resume:  # read once: its config is shown here and train() continues from it
@@ -120,6 +132,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
         say(
             f"data    {'fresh poses every epoch' if config.fresh_poses else 'stored scans'}; effects {fx or 'none'}"
         )
+    if config.real:
+        say(
+            f"real    {', '.join(config.real)}: {100 * config.real_ratio:g} % of every batch "
+            "(labelled real scans, dropped beams only; mapkit label)"
+        )
     proposer = ProposerConfig(cell_m=args.place_cell, headings=args.heading_bins)
     if heading == "estimate":
         say(
@@ -149,6 +166,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
             f"validation: true pose within reach of a proposal {rec}; top-1 median "
             f"{f.get('val_top1_median_m', math.nan) * 100:.1f} cm, {f.get('val_top1_yaw_median_deg', math.nan):.1f} deg"
         )
+        real_rec = ", ".join(
+            f"{100 * v:.1f} % in the top {k.rsplit('_', 1)[1]}"
+            for k, v in f.items()
+            if k.startswith("real_val_recall_at_")
+        )
+        if real_rec:
+            quality += f"; real validation scans ({f.get('real_val_scans', 0)}): {real_rec}"
     else:
         quality = (
             f"best val mean {res.best_val_m * 100:.2f} cm; last: mean {f.get('val_mean_m', math.nan) * 100:.2f} cm, "
@@ -183,6 +207,8 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         "  mapkit train data/apartment -o paper.pt --preset paper --device cuda\n"
         "  mapkit train data/apartment -o model.pt --resume  # continue a killed run\n"
         "  mapkit train data/office -o robust.pt --fresh-poses --aug-noise-sigma 0.02 --aug-obstacles 0.3\n"
+        "  mapkit train data/intel_uniform -o intel_real.pt --fresh-poses --real data/intel_label  # + real scans\n"
+        "  mapkit train data/intel_uniform -o mix.pt --real data/run1 --real data/run2 --real-ratio 0.5\n"
         "  torchrun --nproc_per_node 2 -m mapkit.train data/apartment -o model.pt  # DDP, 2 processes",
         formatter_class=help_formatter(),
     )
@@ -241,6 +267,22 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         "--aug-vanished", type=fraction, metavar="F",
         help="fraction of scans in which mapped things are gone (needs the map: --fresh-poses or a dataset's map)",
     )  # fmt: skip
+    real = p.add_argument_group("real scans (the full-pose model; docs/training.md)")
+    real.add_argument(
+        "--real",
+        type=Path,
+        action="append",
+        metavar="DATASET",
+        help="a labelled real dataset (mapkit label BAG --map MAP -o DATASET) of the same map and "
+        "scanner, mixed into every batch; give it again for more",
+    )
+    real.add_argument(
+        "--real-ratio",
+        type=_ratio,
+        default=0.25,
+        metavar="R",
+        help="the share of each training batch drawn from the real scans, in [0, 1) (default %(default)s)",
+    )
     net = p.add_argument_group("network (default: the preset's)")
     net.add_argument("--arch", choices=["resnet", "shallow"], help="the paper's resnet or its shallow model")
     net.add_argument(
