@@ -19,14 +19,18 @@ to the sensor heading (a beam's direction in the map frame is ``yaw_rad + angle`
    ("people") and rectangles ("boxes") placed by :func:`place_obstacles`; a beam's range
    becomes ``min(map range, distance to the first obstacle it hits)``, with analytic
    ray-circle and ray-rectangle (slab) intersections (:func:`obstacle_ranges`).
-2. **Gaussian noise** on every finite range: ``r + N(0, s)`` with
+2. **Gaussian noise** on every finite range: ``r + range_bias_m + N(0, s)`` with
    ``s = sqrt(noise_sigma_m**2 + (noise_sigma_rel * r)**2)`` (an absolute and a
-   range-proportional part, independent).
+   range-proportional part, independent; the bias is a fitted sensor profile's systematic
+   offset, 0 by default).
 3. **Spurious returns**: with probability ``spurious_prob`` a beam reads uniform in
    ``[range_min_m, min(measured, range_max_m))``; a beam with no return reads uniform in
    ``[range_min_m, range_max_m)``.
 4. **Quantization** of finite ranges to the nearest multiple of ``quantization_m``.
-5. **Dropouts**: with probability ``dropout_prob`` a beam returns nothing (``+inf``).
+5. **Dropouts**: with probability ``dropout_prob`` a beam returns nothing (``+inf``); with a
+   ``dropout_table`` (a fitted sensor profile, :mod:`mapkit.scans.profile`) also with the
+   table's probability for the beam's range (before noise) and its angle of incidence on the
+   map's wall (:mod:`mapkit.scans.incidence`): dark, far and grazing surfaces return less.
 6. **Range limits**: readings below ``range_min_m`` or beyond ``range_max_m`` become ``+inf``.
 
 Randomness comes only from the generator passed in, drawn in that order with shapes that
@@ -39,7 +43,7 @@ import math
 import numbers
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -50,6 +54,7 @@ from mapkit.occupancy.occmap import OccupancyMap
 from mapkit.scans.sampling import clearance_ok
 
 if TYPE_CHECKING:
+    from mapkit.scans.incidence import IncidenceField
     from mapkit.scans.raycast import Raycaster
 
 __all__ = [
@@ -107,6 +112,18 @@ class SensorEffects:
         vanished_fraction: fraction of the scans in which mapped things are gone, in [0, 1]
             (module docstring, step 0).
         vanished_max: each such scan has ``1..vanished_max`` sectors that see through.
+        range_bias_m: added to every finite range (metres, any sign; 0 = off).
+        dropout_range_edges_m: bin edges of the beam's range for ``dropout_table`` (ascending,
+            metres; beams outside take the nearest bin).
+        dropout_incidence_edges_deg: bin edges of the angle of incidence (0 = head-on, 90 =
+            grazing) for ``dropout_table``.
+        dropout_table: ``(R, I)`` probabilities that a beam returns nothing, by range bin and
+            incidence bin (``R = len(range edges) - 1``, ``I = len(incidence edges) - 1``);
+            empty = off.
+        person_radius_m: radius range of a person, metres (uniform).
+        box_side_m: side length range of a box, metres (uniform, each side).
+        vanished_width_m: width of a vanished thing at its sector's centre range, metres.
+        vanished_depth_m: how deep a vanished sector's beams pass into what the map holds.
     """
 
     noise_sigma_m: float = 0.0
@@ -121,8 +138,17 @@ class SensorEffects:
     robot_radius_m: float = 0.3
     vanished_fraction: float = 0.0
     vanished_max: int = 2
+    range_bias_m: float = 0.0
+    dropout_range_edges_m: tuple[float, ...] = ()
+    dropout_incidence_edges_deg: tuple[float, ...] = ()
+    dropout_table: tuple[tuple[float, ...], ...] = ()
+    person_radius_m: tuple[float, float] = PERSON_RADIUS_RANGE_M
+    box_side_m: tuple[float, float] = BOX_SIDE_RANGE_M
+    vanished_width_m: tuple[float, float] = VANISHED_WIDTH_RANGE_M
+    vanished_depth_m: tuple[float, float] = VANISHED_DEPTH_RANGE_M
 
     def __post_init__(self) -> None:
+        self._check_tables()
         for name in ("noise_sigma_m", "noise_sigma_rel", "quantization_m", "robot_radius_m"):
             _real(name, getattr(self, name), minimum=0.0)
         for name in ("dropout_prob", "spurious_prob", "obstacle_fraction", "vanished_fraction"):
@@ -145,17 +171,76 @@ class SensorEffects:
         if self.obstacle_fraction > 0:
             if self.people_max == 0 and self.boxes_max == 0:
                 raise UsageError("obstacle_fraction > 0 needs people_max or boxes_max > 0")
-            smallest = PERSON_RADIUS_RANGE_M[0] if self.people_max else BOX_SIDE_RANGE_M[0] / math.sqrt(2)
+            smallest = self.person_radius_m[0] if self.people_max else self.box_side_m[0] / math.sqrt(2)
             if radius <= self.robot_radius_m + smallest:
                 raise UsageError(
                     f"obstacle_radius_m ({radius:g} m) leaves no room for obstacles: it must exceed "
                     f"robot_radius_m + {smallest:.2f} m = {self.robot_radius_m + smallest:.2f} m"
                 )
 
+    def _check_tables(self) -> None:
+        """Coerce the tuple fields (lists from YAML/JSON) and check them (one-line errors)."""
+        _real("range_bias_m", self.range_bias_m, minimum=-math.inf)
+        for name in ("person_radius_m", "box_side_m", "vanished_width_m", "vanished_depth_m"):
+            v = getattr(self, name)
+            try:
+                lo, hi = (float(x) for x in v)
+            except (TypeError, ValueError):
+                raise UsageError(f"{name} must be a range [low, high] in metres, got {v!r}") from None
+            if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+                raise UsageError(f"{name} must be a range 0 < low <= high in metres, got {v!r}")
+            object.__setattr__(self, name, (lo, hi))
+        edges = {}
+        for name in ("dropout_range_edges_m", "dropout_incidence_edges_deg"):
+            v = getattr(self, name)
+            try:
+                e = tuple(float(x) for x in v)
+            except (TypeError, ValueError):
+                raise UsageError(f"{name} must be a list of numbers, got {v!r}") from None
+            if e and (len(e) < 2 or not all(math.isfinite(x) for x in e) or any(np.diff(e) <= 0)):
+                raise UsageError(f"{name} must hold at least 2 ascending finite numbers, got {v!r}")
+            object.__setattr__(self, name, e)
+            edges[name] = e
+        try:
+            table = tuple(tuple(float(x) for x in row) for row in self.dropout_table)
+        except (TypeError, ValueError):
+            raise UsageError(
+                f"dropout_table must be rows of probabilities, got {self.dropout_table!r}"
+            ) from None
+        object.__setattr__(self, "dropout_table", table)
+        if not table:
+            return
+        n_r, n_i = len(edges["dropout_range_edges_m"]) - 1, len(edges["dropout_incidence_edges_deg"]) - 1
+        if n_r < 1 or n_i < 1 or len(table) != n_r or any(len(row) != n_i for row in table):
+            raise UsageError(
+                f"dropout_table must have {max(n_r, 0)} rows (range bins) of {max(n_i, 0)} probabilities "
+                "(incidence bins)"
+            )
+        if any(not 0.0 <= x <= 1.0 for row in table for x in row):
+            raise UsageError("dropout_table must hold probabilities in [0, 1]")
+
+    def dropout_probability(
+        self, range_m: NDArray[np.float64], incidence_rad: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """The table's no-return probability for beams of ``range_m`` and ``incidence_rad``
+        (same shape; 0 without a table)."""
+        if not self.dropout_table:
+            return np.zeros(np.shape(range_m))
+        table = np.asarray(self.dropout_table, dtype=np.float64)
+        re = np.asarray(self.dropout_range_edges_m)
+        ie = np.radians(np.asarray(self.dropout_incidence_edges_deg))
+        r = np.nan_to_num(range_m, posinf=re[-1])
+        ri = np.clip(np.searchsorted(re, r, side="right") - 1, 0, len(re) - 2)
+        ii = np.clip(np.searchsorted(ie, np.nan_to_num(incidence_rad), side="right") - 1, 0, len(ie) - 2)
+        out: NDArray[np.float64] = table[ri, ii]
+        return out
+
     def is_noop(self) -> bool:
         """True when every effect is off (the ranges only get the range limits)."""
         return (
-            self.noise_sigma_m == 0
+            not self.dropout_table
+            and self.range_bias_m == 0
+            and self.noise_sigma_m == 0
             and self.noise_sigma_rel == 0
             and self.dropout_prob == 0
             and self.spurious_prob == 0
@@ -164,12 +249,19 @@ class SensorEffects:
             and self.vanished_fraction == 0
         )
 
-    def as_dict(self) -> dict[str, float | int]:
-        """Every field as a plain ``float`` / ``int`` (JSON-ready)."""
-        return {
-            k: (int(v) if k in ("people_max", "boxes_max", "vanished_max") else float(v))
-            for k, v in asdict(self).items()
-        }
+    def as_dict(self) -> dict[str, Any]:
+        """Every field as a plain ``float`` / ``int`` / list (JSON- and YAML-ready)."""
+        out: dict[str, Any] = {}
+        for k, v in asdict(self).items():
+            if k in ("people_max", "boxes_max", "vanished_max"):
+                out[k] = int(v)
+            elif k == "dropout_table":
+                out[k] = [[float(x) for x in row] for row in v]
+            elif isinstance(v, tuple):
+                out[k] = [float(x) for x in v]
+            else:
+                out[k] = float(v)
+        return out
 
     @classmethod
     def from_dict(cls, d: Mapping[str, object]) -> SensorEffects:
@@ -278,8 +370,8 @@ def place_obstacles(
     affected = np.asarray(rng.random(n) < effects.obstacle_fraction, dtype=np.bool_)
     k_people = np.asarray(rng.integers(1, n_p + 1, size=n) if n_p else np.zeros(n, dtype=np.int64))
     k_boxes = np.asarray(rng.integers(0, n_q + 1, size=n))
-    circ_r = rng.uniform(*PERSON_RADIUS_RANGE_M, size=(n, n_p))
-    half = 0.5 * rng.uniform(*BOX_SIDE_RANGE_M, size=(n, n_q, 2))
+    circ_r = rng.uniform(*effects.person_radius_m, size=(n, n_p))
+    half = 0.5 * rng.uniform(*effects.box_side_m, size=(n, n_q, 2))
     box[..., 2] = rng.uniform(-np.pi, np.pi, size=(n, n_q))
     want_c = affected[:, None] & (np.arange(n_p)[None, :] < k_people[:, None])
     want_b = affected[:, None] & (np.arange(n_q)[None, :] < k_boxes[:, None])
@@ -403,6 +495,7 @@ def apply_effects(
     range_min_m: float,
     range_max_m: float,
     caster: Raycaster | None = None,
+    incidence: IncidenceField | None = None,
 ) -> NDArray[np.float32]:
     """New ``(N, B)`` float32 ranges with ``effects`` applied (order in the module docstring).
 
@@ -416,6 +509,8 @@ def apply_effects(
         rng: the only source of randomness; the same state gives the same output.
         range_min_m, range_max_m: the sensor's limits; readings outside become ``+inf``.
         caster: a raycaster of ``m`` for the vanished structure (built here when needed and
+            not given).
+        incidence: ``m``'s wall normals for a ``dropout_table`` (built here when needed and
             not given).
 
     Raises:
@@ -442,6 +537,11 @@ def apply_effects(
         raise UsageError(f"effects must be a SensorEffects, got {type(effects).__name__}")
     if not isinstance(rng, np.random.Generator):
         raise UsageError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    if effects.dropout_table:  # by the beam's range and incidence before noise and objects
+        from mapkit.scans.incidence import IncidenceField
+
+        field = incidence if incidence is not None else IncidenceField(m)
+        p_table = effects.dropout_probability(r, field.incidence_rad(p, angles, r))
     if effects.vanished_fraction > 0:
         r = _vanish(r, p, angles, m, effects, rng, hi, caster)
     if effects.obstacle_fraction > 0:
@@ -451,7 +551,9 @@ def apply_effects(
         z = rng.standard_normal((n, b))
         finite = np.isfinite(r)
         sigma = np.hypot(effects.noise_sigma_m, effects.noise_sigma_rel * np.where(finite, r, 0.0))
-        r = np.where(finite, r + sigma * z, r)
+        r = np.where(finite, r + effects.range_bias_m + sigma * z, r)
+    elif effects.range_bias_m != 0:
+        r = r + effects.range_bias_m
     if effects.spurious_prob > 0:
         chosen = rng.random((n, b)) < effects.spurious_prob
         u = rng.random((n, b))
@@ -463,6 +565,8 @@ def apply_effects(
         r = np.where(np.isfinite(r), np.round(r / q) * q, r)
     if effects.dropout_prob > 0:
         r = np.where(rng.random((n, b)) < effects.dropout_prob, np.inf, r)
+    if effects.dropout_table:
+        r = np.where(rng.random((n, b)) < p_table, np.inf, r)
     r = np.where((r < lo) | (r > hi), np.inf, r)
     return r.astype(np.float32)
 
@@ -484,8 +588,8 @@ def _vanish(
     chosen = np.asarray(rng.random(n) < effects.vanished_fraction)
     count = np.asarray(rng.integers(1, k + 1, n))
     centre = np.asarray(rng.integers(0, b, (n, k)))
-    width = rng.uniform(*VANISHED_WIDTH_RANGE_M, (n, k))
-    depth = rng.uniform(*VANISHED_DEPTH_RANGE_M, (n, k))
+    width = rng.uniform(*effects.vanished_width_m, (n, k))
+    depth = rng.uniform(*effects.vanished_depth_m, (n, k))
     through = np.zeros((n, b), dtype=bool)
     extra = np.zeros((n, b))
     slot = np.arange(k)[None, :] < count[:, None]
