@@ -197,3 +197,46 @@ def test_effects_round_trip_with_tables_and_reject_bad_tables() -> None:
     with pytest.raises(MapkitError, match="probabilities"):
         SensorEffects(dropout_range_edges_m=(0.0, 1.0), dropout_incidence_edges_deg=(0.0, 90.0),
                       dropout_table=((1.5,),))  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def profile_path(drive: dict[str, object]) -> Path:
+    """A profile fitted at the drive's true poses (fast: no localization)."""
+    scans = read_scans(drive["bag"])  # type: ignore[arg-type]
+    prof, _m = fit_profile(drive["map"], scans.scanner, scans.ranges_m, drive["gt"], match_steps=1)  # type: ignore[arg-type]
+    return prof.save(Path(drive["dir"]) / "truth_fit.yaml")  # type: ignore[arg-type]
+
+
+def test_synth_simulate_and_localizability_take_the_profile(
+    drive: dict[str, object], profile_path: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+
+    prof = load_profile(profile_path)
+    bag, map_yaml = str(drive["bag"]), str(drive["map_yaml"])
+    out = tmp_path / "ds"
+    rc = main(["synth", "--map", map_yaml, "--scanner-from", bag, "--n", "40", "--heading", "uniform",
+               "--sensor-profile", str(profile_path), "-o", str(out), "--quiet"])  # fmt: skip
+    assert rc == 0, capsys.readouterr().err
+    meta = json.loads((out / "meta.json").read_text())
+    assert SensorEffects.from_dict(meta["options"]["effects"]) == prof.effects
+    sim = tmp_path / "sim.mcap"
+    rc = main(["simulate", "--map", map_yaml, "--scanner-from", bag, "--scans", "5", "--sensor-profile",
+               str(profile_path), "-o", str(sim), "--quiet", "--threads", "1"])  # fmt: skip
+    assert rc == 0, capsys.readouterr().err
+    capsys.readouterr()
+    # with explicit effect options, or for another scanner: one line, nothing written
+    rc = main(["synth", "--map", map_yaml, "--scanner-from", bag, "--n", "40", "--sensor-profile",
+               str(profile_path), "--noise-sigma", "0.01", "-o", str(tmp_path / "a"), "--quiet"])  # fmt: skip
+    _one_line(capsys, rc, "--noise-sigma")
+    rc = main(["synth", "--map", map_yaml, "--scanner", "paper", "--beams", "90", "--n", "40",
+               "--sensor-profile", str(profile_path), "-o", str(tmp_path / "b"), "--quiet"])  # fmt: skip
+    _one_line(capsys, rc, "another scanner")
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+    loc = tmp_path / "loc"
+    rc = main(["localizability", map_yaml, "--scanner-from", bag, "--sensor-profile", str(profile_path),
+               "--step", "2.0", "--headings", "2", "--calibration-scans", "20", "--threads", "1", "--quiet",
+               "-o", str(loc)])  # fmt: skip
+    assert rc == 0, capsys.readouterr().err
+    doc = json.loads((loc / "localizability.json").read_text())
+    assert SensorEffects.from_dict(doc["options"]["effects"]) == prof.effects

@@ -9,7 +9,7 @@ import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from mapkit.errors import MapkitError, UsageError
 
@@ -251,6 +251,50 @@ def add_effect_options(g: argparse._ArgumentGroup, obstacles_help: str) -> None:
         metavar="F",
         help="fraction of scans in which mapped things are gone (beams see through 1-2 sectors)",
     )
+    add_sensor_profile_option(g)
+
+
+def add_sensor_profile_option(g: argparse._ArgumentGroup | argparse.ArgumentParser, extra: str = "") -> None:
+    """``--sensor-profile sensor.yaml``: the effects fitted by ``mapkit fit-sensor``."""
+    g.add_argument(
+        "--sensor-profile",
+        type=Path,
+        metavar="YAML",
+        help="the sensor effects fitted from a real recording by mapkit fit-sensor (instead of the "
+        "effect options and the hand-chosen defaults)" + extra,
+    )
+
+
+#: The effect options of :func:`add_effect_options` and their defaults.
+_EFFECT_OPTIONS = {
+    "noise_sigma": "--noise-sigma",
+    "noise_rel": "--noise-rel",
+    "dropout": "--dropout",
+    "spurious": "--spurious",
+    "quantization": "--quantization",
+    "obstacles": "--obstacles",
+    "vanished": "--vanished",
+}
+
+
+def sensor_profile_from_args(args: argparse.Namespace, scanner: ScannerModelT | None, what: str) -> Any:
+    """The :class:`~mapkit.scans.profile.SensorProfile` of ``--sensor-profile`` (``None`` when not
+    given), checked against ``scanner`` (the scans' scanner, ``what`` names them); refused in one
+    line beside explicit effect options."""
+    path = getattr(args, "sensor_profile", None)
+    if path is None:
+        return None
+    given = [flag for dest, flag in _EFFECT_OPTIONS.items() if getattr(args, dest, 0.0) not in (0, 0.0, None)]
+    if given:
+        raise UsageError(
+            f"--sensor-profile gives every sensor effect; drop {', '.join(given)} (or drop the profile)"
+        )
+    from mapkit.scans.profile import load_profile
+
+    prof = load_profile(path)
+    if scanner is not None:
+        prof.check_scanner(scanner, what=what)
+    return prof
 
 
 def add_run_options(p: argparse.ArgumentParser, threads_help: str) -> None:
@@ -262,9 +306,15 @@ def add_run_options(p: argparse.ArgumentParser, threads_help: str) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def effects_from_args(args: argparse.Namespace) -> SensorEffects:
-    """The :class:`~mapkit.scans.effects.SensorEffects` of :func:`add_effect_options`' options."""
+def effects_from_args(args: argparse.Namespace, scanner: ScannerModelT | None = None) -> SensorEffects:
+    """The :class:`~mapkit.scans.effects.SensorEffects` of :func:`add_effect_options`' options, or
+    of ``--sensor-profile`` (checked against ``scanner`` when given)."""
     from mapkit.scans.effects import SensorEffects
+
+    prof = sensor_profile_from_args(args, scanner, "the chosen scanner")
+    if prof is not None:
+        effects: SensorEffects = prof.effects
+        return effects
 
     return SensorEffects(
         noise_sigma_m=args.noise_sigma,

@@ -116,8 +116,13 @@ def _cmd(args: argparse.Namespace) -> int:
         from mapkit.formats import read_tum
 
         route = read_tum(args.poses)[1]
-    effects = effects_from_args(args)
-    if effects.is_noop() and not args.no_effects:
+    scanner = scanner_from_args(args)
+    effects = effects_from_args(args, scanner)
+    if args.sensor_profile is not None and args.no_effects:
+        raise UsageError("--no-effects and --sensor-profile contradict each other; give one")
+    if args.sensor_profile is not None:
+        pass  # the fitted effects, for the scans and the calibration alike
+    elif effects.is_noop() and not args.no_effects:
         effects = deployment_effects()  # what real scans bring, as the calibration assumes
     elif args.no_effects:
         effects = SensorEffects()
@@ -135,7 +140,6 @@ def _cmd(args: argparse.Namespace) -> int:
                 f"--poses {args.poses}: {int((~free).sum())} of its {route.shape[0]} poses are not in the map's "
                 f"free space (the first: pose {k + 1}, at x {route[k, 0]:.2f} m, y {route[k, 1]:.2f} m)"
             )
-    scanner = scanner_from_args(args)
     workers = choose_threads(args.threads)
     say(f"map     {map_path}: {m.grid.shape[1]} x {m.grid.shape[0]} cells of {m.resolution_m:g} m")
     say(f"scanner {scanner.name}: {scanner.beam_count} beams, {scanner.range_max_m:g} m")
@@ -144,7 +148,10 @@ def _cmd(args: argparse.Namespace) -> int:
     ) as bar:
         loc, cal = prepare_localizer(
             m, scanner, surface="centre" if args.surface == "centre" else "boundary",
-            calibration_options=CalibrationOptions(n_scans=args.calibration_scans, seed=args.seed),
+            calibration_options=CalibrationOptions(
+                n_scans=args.calibration_scans, seed=args.seed,
+                **({"effects": effects} if args.sensor_profile is not None else {}),
+            ),
             workers=workers, progress=bar_to(bar), method=args.method,
             model=args.model,
         )  # fmt: skip

@@ -51,7 +51,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     check_writable(out, force=args.force)
     map_path = map_or_default(args.map)
     scanner = scanner_from_args(args)
-    effects = effects_from_args(args)
+    effects = effects_from_args(args, scanner)
     options = SimulateOptions(
         duration_s=args.duration,
         n_scans=args.scans,

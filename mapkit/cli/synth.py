@@ -39,7 +39,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     check_writable(args.output, force=args.force)  # before any work
     map_path = map_or_default(args.map)
     scanner = scanner_from_args(args)
-    effects = effects_from_args(args)
+    effects = effects_from_args(args, scanner)
     options = SynthOptions(
         n=args.n,
         heading=args.heading,
