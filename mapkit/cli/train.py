@@ -13,6 +13,7 @@ from mapkit.cli import common
 from mapkit.cli.common import (
     Parser,
     add_run_options,
+    add_sensor_profile_option,
     fraction,
     given_or_recorded,
     help_formatter,
@@ -48,8 +49,9 @@ def _ratio(text: str) -> float:
     return v
 
 
-def _train_effects(args: argparse.Namespace) -> SensorEffects | None:
-    """The on-the-fly sensor effects of ``mapkit train`` (None: the preset's, i.e. none)."""
+def _train_effects(args: argparse.Namespace, dataset: Path) -> SensorEffects | None:
+    """The on-the-fly sensor effects of ``mapkit train`` (None: the preset's, i.e. none), or the
+    fitted ones of ``--sensor-profile`` (checked against the dataset's scanner)."""
     from mapkit.scans.effects import SensorEffects
 
     given = {
@@ -60,6 +62,18 @@ def _train_effects(args: argparse.Namespace) -> SensorEffects | None:
         "vanished_fraction": args.aug_vanished,
     }
     given = {k: v for k, v in given.items() if v is not None}
+    if args.sensor_profile is not None:
+        if given:
+            raise UsageError("--sensor-profile gives every training effect; drop the --aug-* options")
+        from mapkit.scans.dataset import open_dataset
+        from mapkit.scans.profile import load_profile
+        from mapkit.scans.scanner import ScannerModel
+
+        prof = load_profile(args.sensor_profile)
+        ds = open_dataset(dataset)
+        prof.check_scanner(ScannerModel.from_dict(ds.meta["scanner"]), what=f"the dataset {ds.path}")
+        effects: SensorEffects = prof.effects
+        return effects
     return SensorEffects(**given) if given else None
 
 
@@ -95,7 +109,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         filters=args.filters,
         blocks_per_stage=args.blocks_per_stage,
         fresh_poses=True if args.fresh_poses else None,
-        augment=_train_effects(args),
+        augment=_train_effects(args, dataset),
         heading=args.heading,
         real=tuple(str(p) for p in args.real) if args.real else None,
         real_ratio=args.real_ratio,
@@ -250,6 +264,10 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         "--fresh-poses",
         action="store_true",
         help="new training poses every epoch, raycast in the dataset's map",
+    )
+    add_sensor_profile_option(
+        aug,
+        "; the full-pose model trains with them on every batch (fresh poses and stored scans alike)",
     )
     aug.add_argument(
         "--aug-noise-sigma", type=non_negative_float, metavar="M", help="Gaussian range noise on every batch"
