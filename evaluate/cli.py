@@ -19,6 +19,7 @@ from mapkit.cli.common import (
     say,
 )
 from mapkit.errors import UsageError
+from mapkit.recordings.window import add_window_options, window_from_args
 
 EXAMPLES = """examples:
   evaluate run.mcap                                        # the model in mapkit.yaml, its map; report/ here
@@ -26,6 +27,9 @@ EXAMPLES = """examples:
   evaluate intel.mcap --map intel_clean.yaml -o report/corr   # correlative: no model, heading unknown
   evaluate intel.mcap --map intel_clean.yaml --model full.pt --method net,correlative,hybrid -o report/all
   evaluate sim.mcap --map apt.yaml --calibration-scans 100 -o report/sim
+  evaluate intel.mcap --map intel_clean.yaml --from 0.5 -o report/test    # the second half only
+  evaluate intel.mcap --model intel.pt --until 120s -o report/first       # the first two minutes
+  evaluate intel.mcap --map intel_clean.yaml --from 0.5 --limit 50 -o report/try
   evaluate intel.mcap --map intel_clean.yaml --calibration out/intel/calibration.json -o report/again
   evaluate robot_bag/ --scan-topic /scan_front --gt-topic /amcl_pose --max-dt 0.1 -o report/amcl
   evaluate run.bag --gt-topic /tf --gt-frame map -o report/tf --force
@@ -33,6 +37,11 @@ EXAMPLES = """examples:
 method: --method net (the network from mapkit train) when --model is given or when neither
 --model nor --map is (the model recorded in mapkit.yaml, as before); --method correlative
 (global correlative matching in the map, nothing trained) when --map is given without --model.
+
+scans: --from F and --until F keep a part of the recording (F: a fraction of it, 0.5, or
+seconds from its first scan, 120s; --until 0.5 and --from 0.5 share no scan), --limit N the
+first N scans from --from; chosen on the LaserScan stamps, so evaluate --from 0.5 scores the
+scans mapkit localize --from 0.5 localizes.
 """
 
 #: Options that only the correlative method takes: (attribute, flag).
@@ -70,6 +79,7 @@ def _cmd(args: argparse.Namespace) -> int:
     from mapkit.evaluate.report import format_summary
     from mapkit.evaluate.run import EvaluateOptions, evaluate_recording, is_proposer
 
+    window = window_from_args(args)  # --until before --from: one line, before any work
     methods = _methods(args.method, args.model, args.map)
     model: Path | None = None
     map_path: Path | None = args.map
@@ -120,6 +130,7 @@ def _cmd(args: argparse.Namespace) -> int:
             calibration=args.calibration,
             calibration_scans=args.calibration_scans or 400,
             seed=args.seed,
+            window=window,
         )
 
     def warn(msg: str) -> None:
@@ -207,6 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="largest time to a ground truth sample, seconds (default %(default)s)",
     )
+    add_window_options(g)
     g2 = p.add_argument_group("localizing")
     g2.add_argument(
         "--method",

@@ -8,7 +8,10 @@
    When their beams differ from the model's, each model beam takes the nearest recorded beam
    by direction in the robot base frame (mount yaw included) if one lies within half a
    recorded beam spacing (:func:`resample_to_model`); a model beam the recording does not
-   cover refuses the bag.
+   cover refuses the bag. ``options.window`` (``--from``, ``--until``, ``--limit``:
+   :class:`~mapkit.recordings.window.ScanWindow`) keeps a part of them, chosen on the
+   LaserScan stamps exactly as ``mapkit localize`` chooses, before anything else: only those
+   scans are associated, localized and reported (summary.json ``options.window`` says which).
 2. **Ground truth** of the laser (:func:`mapkit.recordings.trajectories.read_ground_truth`), associated with
    each scan by time (:func:`mapkit.evaluate.groundtruth.associate`: linear position,
    shortest-arc yaw, ``max_dt``), carried into the evaluation map's frame
@@ -48,10 +51,11 @@ what it used (device, map, ground truth source and frame; one line each) to ``in
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -65,6 +69,7 @@ from mapkit.localize.pipeline import workers_for
 from mapkit.localize.setup import ALL_METHODS
 from mapkit.occupancy.occmap import OccupancyMap, load_map
 from mapkit.progress import bar_to
+from mapkit.recordings.window import ScanWindow
 from mapkit.scans.scanner import ScannerModel
 
 if TYPE_CHECKING:
@@ -117,9 +122,17 @@ class EvaluateOptions:
     calibration: Path | None = None  # a saved calibration (default: calibrate now)
     calibration_scans: int = 400  # synthetic scans to calibrate the confident rule on
     seed: int = 0  # of the calibration scans
+    # which scans of the recording: --from, --until, --limit (default every scan)
+    window: ScanWindow = field(default_factory=ScanWindow)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.window, ScanWindow):
+            raise UsageError(f"window must be a ScanWindow, got {self.window!r}")
 
     def as_dict(self) -> dict[str, Any]:
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        d["window"] = self.window.as_dict()
+        return d
 
 
 def resolve_device(name: str) -> str:
@@ -317,6 +330,17 @@ def evaluate_recording(
     scans = read_scans(bag, opts.scan_topic, base_frame=opts.base_frame, progress=progress)
     if len(scans) == 0:
         raise EvaluationError(f"{bag}: the topic {scans.topic} holds no scans")
+    # the window on the LaserScan stamps, as mapkit localize picks it: the same scans
+    kept = opts.window.select(scans.stamp_ns)  # an empty window: one line, before any work
+    window_doc = opts.window.record(scans.stamp_ns, kept)
+    tell(f"scans   {scans.topic}: {opts.window.used(scans.stamp_ns, kept)}")
+    if kept.size < len(scans):
+        scans = dataclasses.replace(
+            scans,
+            stamp_ns=scans.stamp_ns[kept],
+            log_time_ns=scans.log_time_ns[kept],
+            ranges_m=scans.ranges_m[kept],
+        )
     ranges = scans.ranges_m
     if loc is not None:
         model_scanner = loc.scanner
@@ -397,6 +421,7 @@ def evaluate_recording(
         "gt_in_resolved": frame.used,
         "poses": "T_map_base: robot base in the map frame (ground truth carried from the laser "
         "with the recording's mount)",
+        "window": window_doc,
         **run.options,
     }
     if device is not None:

@@ -13,6 +13,7 @@ from mapkit.cli.common import (
     positive_int,
     say,
 )
+from mapkit.recordings.window import add_window_options, window_from_args
 
 __all__ = ["add_parser", "default_output"]
 
@@ -20,6 +21,9 @@ EXAMPLES = """examples:
   mapkit localize run.mcap                                  # the cleaned map in mapkit.yaml -> run_localized/
   mapkit localize intel.mcap --map intel_clean.yaml -o out/intel
   mapkit localize intel.mcap --map intel_clean.yaml --limit 50 -o try/ --force
+  mapkit localize intel.mcap --map intel_clean.yaml --from 0.5 -o out/test    # the second half only
+  mapkit localize intel.mcap --map intel_clean.yaml --until 120s -o out/first # the first two minutes
+  mapkit localize intel.mcap --map intel_clean.yaml --from 0.5 --limit 20 -o try/  # 20 scans after half-way
   mapkit localize intel.mcap --map intel_clean.yaml --calibration out/intel/calibration.json -o out/again
   mapkit localize robot_bag/ --scan-topic /scan_front --base-frame base_footprint --threads 2 -o out/
   mapkit localize intel.mcap --map intel_clean.yaml --method net --model intel_full.pt -o out/net
@@ -37,7 +41,7 @@ def default_output(bag: Path) -> Path:
 def _cmd_localize(args: argparse.Namespace) -> int:
     from mapkit.localize.run import LocalizeOptions, format_summary, localize_recording
 
-    opts = LocalizeOptions(  # refuses --method net and other bad values before any work
+    opts = LocalizeOptions(  # refuses --method net, --until before --from and others before any work
         method=args.method,
         model=args.model,
         scan_topic=args.scan_topic,
@@ -47,7 +51,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         calibration_scans=args.calibration_scans,
         threads=args.threads,
         seed=args.seed,
-        limit=args.limit,
+        window=window_from_args(args),
     )
     map_path = given_or_recorded(args.map, ("clean_map",), "map", "mapkit localize BAG --map map_clean.yaml")
     out: Path = args.output if args.output is not None else default_output(args.bag)
@@ -67,6 +71,8 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         "space, refinement against the map, a score, and a decision (confident, ambiguous, or not "
         "localized with a reason). The confident rule is calibrated first on synthetic scans of the map "
         "(or loaded with --calibration). Ground truth in the recording is not needed and not used. "
+        "--from, --until and --limit pick a part of the recording (--until 0.5 and --from 0.5 share no "
+        "scan: a model trained on one part can be tried on the other). "
         "Writes one directory: poses.csv (one row per scan: pose, score, confident, ambiguous, runner-up, "
         "covariance, reason), poses.tum (localized scans, for evo), initialpose.mcap (every localized "
         "scan as geometry_msgs/PoseWithCovarianceStamped on /initialpose in the map frame, for nav2's "
@@ -94,9 +100,7 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         default="base_link",
         help="robot base frame in /tf_static; poses are of this frame (default %(default)s)",
     )
-    g.add_argument(
-        "--limit", type=positive_int, metavar="N", help="localize only the first N scans (to try it)"
-    )
+    add_window_options(g)
     g2 = p.add_argument_group("localizing")
     g2.add_argument(
         "--method",

@@ -6,7 +6,7 @@ calibrates its ``confident`` rule on synthetic scans of the map (or loads a save
 calibration), localizes each scan (heading unknown) and writes one output directory,
 atomically (:func:`mapkit.fileio.atomic_directory`):
 
-* ``poses.csv``: one row per scan read, in the bag's order (:data:`POSES_CSV_COLUMNS`): the
+* ``poses.csv``: one row per scan localized, in the bag's order (:data:`POSES_CSV_COLUMNS`): the
   best base pose ``T_map_base``, its score, ``confident``, ``ambiguous``, the runner-up (the
   second distinct place) and its score, the best pose's covariance (x, y in m², yaw in
   rad²), and ``reason``: empty fields and why, for a scan that was not localized;
@@ -19,7 +19,14 @@ atomically (:func:`mapkit.fileio.atomic_directory`):
 * ``calibration.json``: the :class:`~mapkit.localize.calibrate.Calibration` used (reuse it
   with ``calibration=``);
 * ``summary.json``: counts (scans, localized, confident, ambiguous, not localized by
-  reason), the calibration's coverage and precision, timings and the options.
+  reason), the window of scans used (``window``: ``from``, ``until``, ``limit``, the first and
+  last stamp used and how many scans), the calibration's coverage and precision, timings and
+  the options.
+
+The scans localized are every scan of the recording, or the window ``options.window`` picks
+(:class:`~mapkit.recordings.window.ScanWindow`: ``--from F``, ``--until F``, ``--limit N``,
+chosen on the stamps of the scans read), so that scans a model was trained on and the scans
+it is tried on can be kept apart in time.
 
 Bad input (a missing or unreadable bag, a map without free space, a scanner with fewer
 beams than a scan needs returns, a calibration of another map or scanner, an existing
@@ -50,6 +57,7 @@ from mapkit.localize.decide import reason_kind
 from mapkit.localize.interface import Hypotheses
 from mapkit.localize.pipeline import workers_for
 from mapkit.progress import bar_to
+from mapkit.recordings.window import ScanWindow
 
 if TYPE_CHECKING:
     from mapkit.localize.calibrate import Calibration
@@ -145,7 +153,11 @@ class LocalizeOptions:
         calibration_scans: synthetic scans of the calibration (at least 20).
         threads: worker processes (``None``: :func:`mapkit.threads.choose_threads`).
         seed: the calibration's random seed.
-        limit: localize only the first ``limit`` scans (``None``: all).
+        window: which scans of the recording to localize (``--from``, ``--until``,
+            ``--limit``: :class:`~mapkit.recordings.window.ScanWindow`); default every scan.
+        limit: localize only the first ``limit`` scans of the window (``None``: all); the
+            same as ``window``'s limit, which it is folded into (both say the same after
+            construction; two different limits are refused).
     """
 
     method: str = "correlative"
@@ -158,6 +170,7 @@ class LocalizeOptions:
     threads: int | None = None
     seed: int = 0
     limit: int | None = None
+    window: ScanWindow = field(default_factory=ScanWindow)
 
     def __post_init__(self) -> None:
         from mapkit.localize.setup import ALL_METHODS
@@ -189,10 +202,19 @@ class LocalizeOptions:
                 continue
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise UsageError(f"{what}, got {v!r}")
+        if not isinstance(self.window, ScanWindow):
+            raise UsageError(f"window must be a ScanWindow, got {self.window!r}")
+        w = self.window
+        if self.limit is not None and w.limit not in (None, self.limit):
+            raise UsageError(f"two limits: limit {self.limit} and the window's --limit {w.limit}")
+        if self.limit is not None:  # limit= of the library callers, as before: the window's limit
+            object.__setattr__(self, "window", ScanWindow(w.start, w.stop, self.limit))
+        object.__setattr__(self, "limit", self.window.limit)
 
     def as_dict(self) -> dict[str, Any]:
         d = {k: getattr(self, k) for k in self.__dataclass_fields__}
         d["calibration"] = None if self.calibration is None else str(self.calibration)
+        d["window"] = self.window.as_dict()
         return d
 
 
@@ -353,14 +375,15 @@ def localize_recording(
             raise MapkitError(f"{opts.calibration}: calibrated for another map (its grid checksum differs)")
     scans = read_scans(bag_path, opts.scan_topic, base_frame=opts.base_frame, progress=progress)
     n_total = len(scans)
-    n = n_total if opts.limit is None else min(n_total, opts.limit)
-    ranges = np.asarray(scans.ranges_m[:n], dtype=np.float64)
-    stamps = np.asarray(scans.stamp_ns[:n], dtype=np.int64)
+    picked = opts.window.select(scans.stamp_ns)  # an empty window: one line, before any work
+    n = int(picked.size)
+    ranges = np.asarray(scans.ranges_m[picked], dtype=np.float64)
+    stamps = np.asarray(scans.stamp_ns[picked], dtype=np.int64)
     scanner = scans.scanner
     t_read = time.perf_counter()
     say(
         f"bag      {bag_path}: {scans.topic} (frame {scans.frame_id}), "
-        + (f"{n} of {n_total} scans (--limit)" if n < n_total else f"{n} scans")
+        + opts.window.used(scans.stamp_ns, picked)
     )
     say(f"scanner  {_describe_scanner(scanner)}")
     say(f"map      {map_p}: {m.grid.shape[1]} x {m.grid.shape[0]} cells of {m.resolution_m:g} m")
@@ -430,6 +453,7 @@ def localize_recording(
         "model": None if opts.model is None else str(opts.model),
         "surface": surface,
         "simulated_recording": simulated,
+        "window": opts.window.record(scans.stamp_ns, picked),
         "counts": {
             "scans_in_topic": n_total,
             "scans": n,

@@ -29,7 +29,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from mapkit.errors import UsageError
 
-__all__ = ["WindowBound", "ScanWindow", "add_window_options", "parse_window_bound", "window_from_args"]
+__all__ = ["ScanWindow", "WindowBound", "add_window_options", "parse_window_bound", "window_from_args"]
 
 _SECONDS = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*s\s*$")
 
@@ -53,13 +53,17 @@ class WindowBound:
             )
 
     def offset_ns(self, duration_ns: int) -> float:
-        """Nanoseconds after the first scan."""
+        """Nanoseconds after the first scan, rounded to the nanosecond (stamps are whole
+        nanoseconds: ``0.3s`` is 300000000, not float64's 300000000.00000006)."""
         if self.unit == "fraction":
-            return self.value * duration_ns
-        return self.value * 1e9
+            return float(round(self.value * duration_ns))
+        return float(round(self.value * 1e9))
 
     def text(self) -> str:
-        return f"{self.value:g}s" if self.unit == "s" else f"{self.value:g}"
+        """The option's text: ``0.5``, ``120s`` (every digit kept: what was used is recorded)."""
+        g = f"{self.value:g}"
+        v = g if float(g) == self.value else repr(self.value)
+        return f"{v}s" if self.unit == "s" else v
 
 
 def parse_window_bound(text: str) -> WindowBound:
@@ -101,6 +105,13 @@ class ScanWindow:
         ):
             raise UsageError(f"limit must be a whole number of scans >= 1, got {self.limit!r}")
         a, b = self.start, self.stop
+        if b is not None and b.value == 0:
+            raise UsageError(f"--until {b.text()} is the first scan: the window holds no scan")
+        if a is not None and a.unit == "fraction" and a.value >= 1:
+            raise UsageError(
+                f"--from {a.text()} is the end of the recording: the window holds no scan "
+                "(--until 1 keeps the last scan)"
+            )
         if a is not None and b is not None and a.unit == b.unit and b.value <= a.value:
             raise UsageError(
                 f"--until {b.text()} must come after --from {a.text()}: the window holds no scan"
@@ -110,26 +121,38 @@ class ScanWindow:
     def is_everything(self) -> bool:
         return self.start is None and self.stop is None and self.limit is None
 
+    def _offsets_ns(self, duration_ns: int) -> tuple[float, float]:
+        """``(from, until)`` in nanoseconds after the first scan (``-inf``/``inf``: open)."""
+        lo = -math.inf if self.start is None else self.start.offset_ns(duration_ns)
+        if self.stop is None or (self.stop.unit == "fraction" and self.stop.value >= 1.0):
+            hi = math.inf
+        else:
+            hi = self.stop.offset_ns(duration_ns)
+        return lo, hi
+
     def bounds_ns(self, stamps_ns: ArrayLike) -> tuple[float, float]:
         """``(t_from, t_until)`` absolute stamps (ns) of the window for these scans."""
         t = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
         if t.size == 0:
             return 0.0, 0.0
         t0, t1 = int(t.min()), int(t.max())
-        duration = t1 - t0
-        lo = -math.inf if self.start is None else t0 + self.start.offset_ns(duration)
-        if self.stop is None or (self.stop.unit == "fraction" and self.stop.value >= 1.0):
-            hi = math.inf
-        else:
-            hi = t0 + self.stop.offset_ns(duration)
-        return lo, hi
+        lo, hi = self._offsets_ns(t1 - t0)
+        return t0 + lo, t0 + hi
 
     def mask(self, stamps_ns: ArrayLike) -> NDArray[np.bool_]:
-        """``(N,)`` the scans in the window (before the limit)."""
+        """``(N,)`` the scans in the window (before the limit).
+
+        Compared as offsets from the first scan, not as absolute stamps: a stamp since 1970 in
+        float64 is only good to 256 ns, an offset (up to 104 days) to the nanosecond, so a scan
+        exactly at ``--from 120s`` is in the window.
+        """
         t = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
-        lo, hi = self.bounds_ns(t)
-        tf = t.astype(np.float64)
-        return np.asarray((tf >= lo) & (tf < hi), dtype=bool)
+        if t.size == 0:
+            return np.zeros(0, dtype=bool)
+        t0 = int(t.min())
+        lo, hi = self._offsets_ns(int(t.max()) - t0)
+        rel = (t - t0).astype(np.float64)
+        return np.asarray((rel >= lo) & (rel < hi), dtype=bool)
 
     def select(self, stamps_ns: ArrayLike) -> NDArray[np.int64]:
         """Indices (ascending, the recording's order) of the scans the command uses.
@@ -161,6 +184,34 @@ class ScanWindow:
             "until": None if self.stop is None else self.stop.text(),
             "limit": self.limit,
         }
+
+    def record(self, stamps_ns: ArrayLike, selected: ArrayLike) -> dict[str, Any]:
+        """What a summary says about the scans used: :meth:`as_dict`, the first and last stamp
+        (ns; ``None`` when none) of the ``selected`` scans (indices into ``stamps_ns``, the
+        scans read), how many they are and how many were read."""
+        t = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+        sel = t[np.asarray(selected, dtype=np.int64).reshape(-1)]
+        return {
+            **self.as_dict(),
+            "first_stamp_ns": int(sel.min()) if sel.size else None,
+            "last_stamp_ns": int(sel.max()) if sel.size else None,
+            "scans": int(sel.size),
+            "scans_in_topic": int(t.size),
+        }
+
+    def used(self, stamps_ns: ArrayLike, selected: ArrayLike) -> str:
+        """One line for the terminal: ``455 of 910 scans (--from 0.5: 45.5-90.9 s after the
+        first scan)``, or ``910 scans`` for the whole recording."""
+        t = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+        sel = t[np.asarray(selected, dtype=np.int64).reshape(-1)]
+        if self.is_everything:
+            return f"{sel.size} scans"
+        span = ""
+        if sel.size:
+            t0 = int(t.min())
+            a, b = (int(sel.min()) - t0) / 1e9, (int(sel.max()) - t0) / 1e9
+            span = f": {a:.1f}-{b:.1f} s after the first scan"
+        return f"{sel.size} of {t.size} scans ({self.describe()}{span})"
 
     @classmethod
     def parse(cls, start: str | None = None, stop: str | None = None, limit: int | None = None) -> ScanWindow:
