@@ -59,6 +59,15 @@ CORE = [
     "mapkit.recordings.mapping",
     "mapkit.localize.localizability",
     "mapkit.localize.run",
+    "mapkit.recordings.window",
+    "mapkit.scans.incidence",
+    "mapkit.scans.profile",
+    "mapkit.localize.fitsensor",
+    "mapkit.localize.profile_png",
+    "mapkit.cli.fit_sensor",
+    "mapkit.scans.scanids",
+    "mapkit.localize.label",
+    "mapkit.cli.label",
     "mapkit.cli",
 ]
 HEAVY = ("torch", "rosbags", "matplotlib", "open3d")

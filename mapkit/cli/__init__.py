@@ -14,9 +14,11 @@ from mapkit import __version__
 from mapkit.cli import (
     clean,
     export,
+    fit_sensor,
     generate,
     import_mesh,
     info,
+    label,
     localizability,
     localize,
     map_from_bag,
@@ -54,6 +56,8 @@ def build_parser() -> Parser:
     train.add_parser(sub)
     export.add_parser(sub)
     localize.add_parser(sub)
+    fit_sensor.add_parser(sub)
+    label.add_parser(sub)
     localizability.add_parser(sub)
     return parser
 

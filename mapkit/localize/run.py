@@ -61,6 +61,8 @@ from mapkit.recordings.window import ScanWindow
 
 if TYPE_CHECKING:
     from mapkit.localize.calibrate import Calibration
+    from mapkit.localize.pipeline import MapLocalizer
+    from mapkit.occupancy.occmap import OccupancyMap
     from mapkit.scans.scanner import ScannerModel
 
 __all__ = [
@@ -75,9 +77,11 @@ __all__ = [
     "SUMMARY_JSON",
     "LocalizeOptions",
     "LocalizeResult",
+    "PreparedLocalizer",
     "format_summary",
     "localize_recording",
     "poses_csv_text",
+    "prepare_recording_localizer",
 ]
 
 POSES_CSV = "poses.csv"
@@ -311,6 +315,109 @@ def _refuse_output_over_inputs(out: Path, inputs: list[Path]) -> None:
             raise UsageError(f"{out}: the output directory would replace the input {p}; choose another -o")
 
 
+@dataclass(frozen=True, eq=False)
+class PreparedLocalizer:
+    """The calibrated localizer of one recording (:func:`prepare_recording_localizer`)."""
+
+    localizer: MapLocalizer
+    calibration: Calibration
+    calibration_file: Path | None
+    """The calibration loaded (``None``: calibrated now)."""
+    surface: str
+    simulated: bool
+    """Whether ``mapkit simulate`` recorded the bag (its metadata says which map it drove in)."""
+    threads: int
+
+    def localize(self, ranges_m: ArrayLike, *, progress: bool = False) -> tuple[Hypotheses, int]:
+        """``(N, B)`` scans (heading unknown) -> their hypotheses and the worker processes used
+        (up to ``threads``, one per :data:`~mapkit.localize.pipeline.SCANS_PER_WORKER` scans)."""
+        from tqdm import tqdm
+
+        r = np.asarray(ranges_m, dtype=np.float64)
+        n = int(r.shape[0])
+        workers = workers_for(n, self.threads)
+        with tqdm(total=n, unit="scan", desc="localize", disable=not progress, leave=False) as bar:
+            hyp = self.localizer.localize_parallel(r, workers=workers, progress=bar_to(bar))
+        return hyp, workers
+
+    def calibration_summary(self) -> dict[str, Any]:
+        """summary.json's ``calibration``: where the rule came from, coverage, precision, thresholds."""
+        cal = self.calibration
+        return {
+            "source": "calibrated" if self.calibration_file is None else str(self.calibration_file),
+            "n_scans": cal.n_scans,
+            "coverage": cal.coverage,
+            "precision": cal.precision,
+            "correct": cal.correct,
+            "target_precision": cal.target_precision,
+            "reached": cal.reached,
+            "confident_score": cal.rule.confident_score,
+            "confident_gap": cal.rule.confident_gap,
+        }
+
+
+def prepare_recording_localizer(
+    bag: Path,
+    m: OccupancyMap,
+    scanner: ScannerModel,
+    topic: str,
+    opts: LocalizeOptions,
+    *,
+    progress: bool = False,
+    info: Callable[[str], None] | None = None,
+) -> PreparedLocalizer:
+    """The localizer ``mapkit localize`` (and ``mapkit label``) uses for a recording's scans.
+
+    Refuses a scanner with too few beams to localize a scan; picks the refinement surface
+    (``opts.surface``, ``auto``: ``boundary`` for a recording of ``mapkit simulate``, else
+    ``centre``); builds the stages of ``opts.method`` for the map ``m`` and calibrates their
+    confident rule on ``opts.calibration_scans`` synthetic scans (or loads ``opts.calibration``,
+    checked against the map, scanner, method and model), a tqdm bar when ``progress``. Says the
+    method, surface and calibration to ``info``, one line each.
+
+    Raises:
+        MapkitError: bad input (one line).
+    """
+    from tqdm import tqdm
+
+    from mapkit.localize.calibrate import CalibrationOptions
+    from mapkit.localize.decide import DecisionRule
+    from mapkit.localize.setup import prepare_localizer, surface_for
+    from mapkit.recordings.trajectories import read_map_frame
+    from mapkit.threads import choose_threads
+
+    say = info or (lambda _msg: None)
+    need = DecisionRule().min_returns
+    if scanner.beam_count < need:
+        raise UsageError(
+            f"the scanner on {topic} has {scanner.beam_count} beams; a scan needs at least "
+            f"{need} returns to be localized in a map, so none of its scans could be"
+        )
+    simulated = read_map_frame(bag) is not None
+    surface = surface_for(opts.surface, simulated)
+    why = "given"
+    if opts.surface == "auto":
+        why = "auto: recorded by mapkit simulate" if simulated else "auto: a real recording"
+    say(f"method   {opts.method}, refinement surface {surface} ({why})")
+
+    workers = choose_threads(opts.threads)
+    cal_opts = None if opts.calibration is not None else CalibrationOptions(
+        n_scans=opts.calibration_scans, seed=opts.seed
+    )  # fmt: skip
+    with tqdm(
+        total=cal_opts.n_scans if cal_opts else 0, unit="scan", desc="calibrate",
+        disable=not progress or cal_opts is None, leave=False,
+    ) as bar:  # fmt: skip
+        loc, cal = prepare_localizer(
+            m, scanner, surface=surface, calibration=opts.calibration, calibration_options=cal_opts,
+            workers=workers, progress=bar_to(bar), method=opts.method, model=opts.model,
+        )  # fmt: skip
+    source = f"loaded from {opts.calibration}" if opts.calibration is not None else "calibrated now"
+    say(f"calibration {_describe_calibration(cal, source)}")
+    file = None if opts.calibration is None else Path(opts.calibration)
+    return PreparedLocalizer(loc, cal, file, surface, simulated, workers)
+
+
 def localize_recording(
     bag: str | Path,
     map_path: str | Path,
@@ -336,18 +443,12 @@ def localize_recording(
     Raises:
         MapkitError: bad input (one line; nothing written).
     """
-    from tqdm import tqdm
-
     from mapkit.fileio import atomic_directory, check_writable
     from mapkit.formats import json_safe, tum_text
-    from mapkit.localize.calibrate import Calibration, CalibrationOptions
-    from mapkit.localize.decide import DecisionRule
-    from mapkit.localize.setup import prepare_localizer, surface_for
+    from mapkit.localize.calibrate import Calibration
     from mapkit.occupancy.occmap import load_map
     from mapkit.recordings.laserscans import read_scans
-    from mapkit.recordings.trajectories import read_map_frame
     from mapkit.recordings.writer import write_initial_poses
-    from mapkit.threads import choose_threads
 
     t_start = time.perf_counter()
     opts = options or LocalizeOptions()
@@ -387,40 +488,16 @@ def localize_recording(
     )
     say(f"scanner  {_describe_scanner(scanner)}")
     say(f"map      {map_p}: {m.grid.shape[1]} x {m.grid.shape[0]} cells of {m.resolution_m:g} m")
-    need = DecisionRule().min_returns
-    if scanner.beam_count < need:
-        raise UsageError(
-            f"the scanner on {scans.topic} has {scanner.beam_count} beams; a scan needs at least "
-            f"{need} returns to be localized in a map, so none of its scans could be"
-        )
     if n == 0:
         raise UsageError(f"{bag_path}: no scans on {scans.topic} to localize")
-    simulated = read_map_frame(bag_path) is not None
-    surface = surface_for(opts.surface, simulated)
-    why = "given"
-    if opts.surface == "auto":
-        why = "auto: recorded by mapkit simulate" if simulated else "auto: a real recording"
-    say(f"method   {opts.method}, refinement surface {surface} ({why})")
-
-    workers = choose_threads(opts.threads)
-    cal_opts = None if opts.calibration is not None else CalibrationOptions(
-        n_scans=opts.calibration_scans, seed=opts.seed
-    )  # fmt: skip
-    with tqdm(
-        total=cal_opts.n_scans if cal_opts else 0, unit="scan", desc="calibrate",
-        disable=not progress or cal_opts is None, leave=False,
-    ) as bar:  # fmt: skip
-        loc, cal = prepare_localizer(
-            m, scanner, surface=surface, calibration=opts.calibration, calibration_options=cal_opts,
-            workers=workers, progress=bar_to(bar), method=opts.method, model=opts.model,
-        )  # fmt: skip
-    source = f"loaded from {opts.calibration}" if opts.calibration is not None else "calibrated now"
-    say(f"calibration {_describe_calibration(cal, source)}")
+    prepared = prepare_recording_localizer(
+        bag_path, m, scanner, scans.topic, opts, progress=progress, info=say
+    )
+    cal, surface, simulated = prepared.calibration, prepared.surface, prepared.simulated
+    workers = prepared.threads
     t_prepare = time.perf_counter()
 
-    loc_workers = workers_for(n, workers)
-    with tqdm(total=n, unit="scan", desc="localize", disable=not progress, leave=False) as bar:
-        hyp = loc.localize_parallel(ranges, workers=loc_workers, progress=bar_to(bar))
+    hyp, loc_workers = prepared.localize(ranges, progress=progress)
     t_localize = time.perf_counter()
 
     localized = hyp.localized()
@@ -463,17 +540,7 @@ def localize_recording(
             "not_localized": int(n - localized.sum()),
             "not_localized_reasons": reasons,
         },
-        "calibration": {
-            "source": "calibrated" if opts.calibration is None else str(opts.calibration),
-            "n_scans": cal.n_scans,
-            "coverage": cal.coverage,
-            "precision": cal.precision,
-            "correct": cal.correct,
-            "target_precision": cal.target_precision,
-            "reached": cal.reached,
-            "confident_score": cal.rule.confident_score,
-            "confident_gap": cal.rule.confident_gap,
-        },
+        "calibration": prepared.calibration_summary(),
         "timings": {},
         "options": {**opts.as_dict(), "force": force},
         "files": list(files),
