@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -141,6 +142,9 @@ def _cmd(args: argparse.Namespace) -> int:
                 f"free space (the first: pose {k + 1}, at x {route[k, 0]:.2f} m, y {route[k, 1]:.2f} m)"
             )
     workers = choose_threads(args.threads)
+    cal_opts = CalibrationOptions(n_scans=args.calibration_scans, seed=args.seed)
+    if args.sensor_profile is not None:  # the calibration scans get the fitted effects too
+        cal_opts = dataclasses.replace(cal_opts, effects=effects)
     say(f"map     {map_path}: {m.grid.shape[1]} x {m.grid.shape[0]} cells of {m.resolution_m:g} m")
     say(f"scanner {scanner.name}: {scanner.beam_count} beams, {scanner.range_max_m:g} m")
     with tqdm(
@@ -148,10 +152,7 @@ def _cmd(args: argparse.Namespace) -> int:
     ) as bar:
         loc, cal = prepare_localizer(
             m, scanner, surface="centre" if args.surface == "centre" else "boundary",
-            calibration_options=CalibrationOptions(
-                n_scans=args.calibration_scans, seed=args.seed,
-                **({"effects": effects} if args.sensor_profile is not None else {}),
-            ),
+            calibration_options=cal_opts,
             workers=workers, progress=bar_to(bar), method=args.method,
             model=args.model,
         )  # fmt: skip

@@ -223,11 +223,12 @@ def measure(
         by_inc = lost.sum(axis=0) / np.maximum(cnt.sum(axis=0), 1)
 
     # ---- objects the map lacks (shorter runs) and spurious single returns
+    inc_rad = sc.angle_increment_rad or sc.fov_rad / sc.beam_count  # uneven beams: the mean spacing
     si, sj, ln = _runs(shorter)
     obj = ln >= 2
     centre = sj + ln // 2
     obj_r = real[si[obj], centre[obj]]
-    width = ln[obj] * sc.angle_increment_rad * obj_r
+    width = ln[obj] * inc_rad * obj_r
     objects_per_scan = np.bincount(si[obj], minlength=n).astype(np.int64)
     spurious = int(ln[~obj].sum())
 
@@ -236,7 +237,7 @@ def measure(
     van = vl >= 2
     vc = vj + vl // 2
     v_r = mapr[vi[van], vc[van]]
-    v_width = vl[van] * sc.angle_increment_rad * v_r
+    v_width = vl[van] * inc_rad * v_r
     vanished_per_scan = np.bincount(vi[van], minlength=n).astype(np.int64)
     li, lj = np.nonzero(longer)
     extra = res[li, lj]

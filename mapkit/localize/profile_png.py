@@ -54,14 +54,16 @@ def profile_png(
     gs = fig.add_gridspec(2, 4)
     for k, i in enumerate(pick):
         ax = fig.add_subplot(gs[0, k])
-        for r, style, label in (
-            (mapr[k], dict(c="0.75", s=10), "map (raycast at the fix)"),
-            (real_scans[i], dict(c="k", s=3), "real scan"),
-            (synth_scans[i], dict(c="tab:red", s=3), "synthetic, fitted profile"),
+        for r, colour, size, label in (
+            (mapr[k], "0.75", 10.0, "map (raycast at the fix)"),
+            (real_scans[i], "k", 3.0, "real scan"),
+            (synth_scans[i], "tab:red", 3.0, "synthetic, fitted profile"),
         ):
             rr = np.asarray(r, dtype=np.float64)
             ok = np.isfinite(rr)
-            ax.scatter(rr[ok] * np.cos(angles[ok]), rr[ok] * np.sin(angles[ok]), label=label, **style)
+            ax.scatter(
+                rr[ok] * np.cos(angles[ok]), rr[ok] * np.sin(angles[ok]), c=colour, s=size, label=label
+            )
         ax.plot([0], [0], "b^", ms=6)
         ax.set_aspect("equal")
         ax.set_title(f"fix {i + 1} of {n} (laser frame, m)", fontsize=9)
@@ -104,7 +106,7 @@ def profile_png(
     ax.legend(fontsize=8)
 
     ax = fig.add_subplot(gs[1, 3])
-    bins = np.linspace(0, 0.6, 25)
+    bins = np.linspace(0, 0.6, 25).tolist()
     for vals, c, label in (
         (real.object_radius_m, "k", "objects, real"),
         (synth.object_radius_m, "tab:red", "objects, synthetic"),
