@@ -131,6 +131,7 @@ def _cmd(args: argparse.Namespace) -> int:
             calibration_scans=args.calibration_scans or 400,
             seed=args.seed,
             window=window,
+            allow_trained_scans=args.allow_trained_scans,
         )
 
     def warn(msg: str) -> None:
@@ -185,6 +186,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--model",
         type=Path,
         help="checkpoint from mapkit train, for --method net (default: the one in mapkit.yaml)",
+    )
+    p.add_argument(
+        "--allow-trained-scans",
+        action="store_true",
+        help="score scans the --model was trained on (mapkit train --real) anyway, with a warning; "
+        "without it they are refused (pick others with --from/--until)",
     )
     p.add_argument(
         "--map",

@@ -166,6 +166,11 @@ def compare_methods(
         raise UsageError("compare needs at least two methods")
     out = Path(out_dir)
     check_writable(out, force=force)
+    net = [name for name in methods if name in ("net", "hybrid")]
+    if net and isinstance(model, (str, Path)):  # refused before the first method localizes
+        from mapkit.evaluate.run import refuse_trained_scans
+
+        refuse_trained_scans(bag, model, options(net[0]))
     tell = info or (lambda _m: None)
     figures: dict[str, dict[str, Any]] = {}
     errors: dict[str, np.ndarray] = {}

@@ -12,6 +12,9 @@
    :class:`~mapkit.recordings.window.ScanWindow`) keeps a part of them, chosen on the
    LaserScan stamps exactly as ``mapkit localize`` chooses, before anything else: only those
    scans are associated, localized and reported (summary.json ``options.window`` says which).
+   A model trained on some of them (its checkpoint's ``real_scans``, ``mapkit train --real``)
+   is refused in one line before any localizing, or, with ``allow_trained_scans``, scores them
+   with a warning (summary.json ``options.trained_scans``: how many, from which bags).
 2. **Ground truth** of the laser (:func:`mapkit.recordings.trajectories.read_ground_truth`), associated with
    each scan by time (:func:`mapkit.evaluate.groundtruth.associate`: linear position,
    shortest-arc yaw, ``max_dt``), carried into the evaluation map's frame
@@ -82,6 +85,7 @@ __all__ = [
     "EvaluateOptions",
     "EvaluationError",
     "evaluate_recording",
+    "refuse_trained_scans",
     "resample_to_model",
     "resolve_device",
     "resolve_method",
@@ -124,10 +128,15 @@ class EvaluateOptions:
     seed: int = 0  # of the calibration scans
     # which scans of the recording: --from, --until, --limit (default every scan)
     window: ScanWindow = field(default_factory=ScanWindow)
+    # score scans the model was trained on (checkpoint["real_scans"], mapkit train --real), with a
+    # warning; without it they are refused before any localizing
+    allow_trained_scans: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.window, ScanWindow):
             raise UsageError(f"window must be a ScanWindow, got {self.window!r}")
+        if not isinstance(self.allow_trained_scans, bool):
+            raise UsageError(f"allow_trained_scans must be true or false, got {self.allow_trained_scans!r}")
 
     def as_dict(self) -> dict[str, Any]:
         d = {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -210,6 +219,40 @@ def _same_beams(a: ScannerModel, b: ScannerModel) -> bool:
     da = np.asarray(a.angles_array()) + a.T_base_laser.yaw_rad
     db = np.asarray(b.angles_array()) + b.T_base_laser.yaw_rad
     return bool(np.all(np.abs(wrap_angle(da - db)) < 1e-6))
+
+
+def trained_scans_record(
+    ckpt: dict[str, Any],
+    model: str,
+    stamps_ns: NDArray[np.int64],
+    ranges_m: NDArray[np.float32],
+    opts: EvaluateOptions,
+    warn: Callable[[str], None] | None,
+) -> dict[str, Any]:
+    """Refuse (one line) to score ``model`` on scans of the window it was trained on, unless
+    ``opts.allow_trained_scans`` (then one warning line); the summary's ``trained_scans``
+    record (:func:`mapkit.scans.scanids.check_trained_scans`)."""
+    from mapkit.scans.scanids import check_trained_scans
+
+    return check_trained_scans(
+        ckpt.get("real_scans"), model, stamps_ns, ranges_m, allow=opts.allow_trained_scans, warn=warn
+    )
+
+
+def refuse_trained_scans(bag: str | Path, model: str | Path, opts: EvaluateOptions) -> None:
+    """:func:`trained_scans_record`'s refusal alone, before several methods run on ``bag``
+    (``evaluate --method correlative,net``): the window's scans are read only when the model's
+    checkpoint records real scans; nothing is said when they are allowed (each method's run
+    warns)."""
+    from mapkit.recordings.laserscans import read_scans
+    from mapkit.train.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(Path(model))
+    if not ckpt.get("real_scans") or opts.allow_trained_scans:
+        return
+    scans = read_scans(bag, opts.scan_topic, base_frame=opts.base_frame)
+    kept = opts.window.select(scans.stamp_ns)
+    trained_scans_record(ckpt, str(model), scans.stamp_ns[kept], scans.ranges_m[kept], opts, None)
 
 
 def evaluate_recording(
@@ -341,6 +384,9 @@ def evaluate_recording(
             log_time_ns=scans.log_time_ns[kept],
             ranges_m=scans.ranges_m[kept],
         )
+    trained_scans: dict[str, Any] | None = None
+    if ckpt is not None:  # no scoring a model on the scans it trained on (mapkit train --real)
+        trained_scans = trained_scans_record(ckpt, str(model), scans.stamp_ns, scans.ranges_m, opts, say)
     ranges = scans.ranges_m
     if loc is not None:
         model_scanner = loc.scanner
@@ -422,6 +468,7 @@ def evaluate_recording(
         "poses": "T_map_base: robot base in the map frame (ground truth carried from the laser "
         "with the recording's mount)",
         "window": window_doc,
+        "trained_scans": trained_scans,
         **run.options,
     }
     if device is not None:

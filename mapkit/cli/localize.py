@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from mapkit.cli.common import (
@@ -52,12 +53,14 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         threads=args.threads,
         seed=args.seed,
         window=window_from_args(args),
+        allow_trained_scans=args.allow_trained_scans,
     )
     map_path = given_or_recorded(args.map, ("clean_map",), "map", "mapkit localize BAG --map map_clean.yaml")
     out: Path = args.output if args.output is not None else default_output(args.bag)
     res = localize_recording(
-        args.bag, map_path, out, options=opts, force=args.force, progress=not args.quiet, info=say
-    )
+        args.bag, map_path, out, options=opts, force=args.force, progress=not args.quiet, info=say,
+        warn=lambda msg: print(msg, file=sys.stderr, flush=True),
+    )  # fmt: skip
     say(format_summary(res.summary, res.out_dir))
     return 0
 
@@ -116,6 +119,12 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         type=Path,
         metavar="MODEL.pt",
         help="for --method net and hybrid: a full-pose model (mapkit train on a --heading uniform dataset)",
+    )
+    g2.add_argument(
+        "--allow-trained-scans",
+        action="store_true",
+        help="localize scans the --model was trained on (mapkit train --real) anyway, with a warning; "
+        "without it they are refused (pick others with --from/--until)",
     )
     g2.add_argument(
         "--surface",

@@ -21,7 +21,8 @@ atomically (:func:`mapkit.fileio.atomic_directory`):
 * ``summary.json``: counts (scans, localized, confident, ambiguous, not localized by
   reason), the window of scans used (``window``: ``from``, ``until``, ``limit``, the first and
   last stamp used and how many scans), the calibration's coverage and precision, timings and
-  the options.
+  the options; with a ``--model``, ``trained_scans``: how many of the scans it was trained on
+  (``mapkit train --real``) and whether ``--allow-trained-scans`` let them through.
 
 The scans localized are every scan of the recording, or the window ``options.window`` picks
 (:class:`~mapkit.recordings.window.ScanWindow`: ``--from F``, ``--until F``, ``--limit N``,
@@ -30,8 +31,10 @@ it is tried on can be kept apart in time.
 
 Bad input (a missing or unreadable bag, a map without free space, a scanner with fewer
 beams than a scan needs returns, a calibration of another map or scanner, an existing
-output without ``force``) raises a one-line :class:`~mapkit.errors.MapkitError` before
-anything is written; the output is checked before any work.
+output without ``force``, a model trained on some of the scans without
+``allow_trained_scans``: :func:`mapkit.scans.scanids.check_trained_scans`) raises a one-line
+:class:`~mapkit.errors.MapkitError` before anything is written; the output is checked before
+any work.
 
 This module never imports :mod:`mapkit.evaluate` (the core does not depend on it).
 """
@@ -162,6 +165,8 @@ class LocalizeOptions:
         limit: localize only the first ``limit`` scans of the window (``None``: all); the
             same as ``window``'s limit, which it is folded into (both say the same after
             construction; two different limits are refused).
+        allow_trained_scans: localize scans the ``model`` was trained on (its checkpoint's
+            ``real_scans``, ``mapkit train --real``) with a warning; without it they are refused.
     """
 
     method: str = "correlative"
@@ -175,6 +180,7 @@ class LocalizeOptions:
     seed: int = 0
     limit: int | None = None
     window: ScanWindow = field(default_factory=ScanWindow)
+    allow_trained_scans: bool = False
 
     def __post_init__(self) -> None:
         from mapkit.localize.setup import ALL_METHODS
@@ -208,6 +214,8 @@ class LocalizeOptions:
                 raise UsageError(f"{what}, got {v!r}")
         if not isinstance(self.window, ScanWindow):
             raise UsageError(f"window must be a ScanWindow, got {self.window!r}")
+        if not isinstance(self.allow_trained_scans, bool):
+            raise UsageError(f"allow_trained_scans must be true or false, got {self.allow_trained_scans!r}")
         w = self.window
         if self.limit is not None and w.limit not in (None, self.limit):
             raise UsageError(f"two limits: limit {self.limit} and the window's --limit {w.limit}")
@@ -427,6 +435,7 @@ def localize_recording(
     force: bool = False,
     progress: bool = False,
     info: Callable[[str], None] | None = None,
+    warn: Callable[[str], None] | None = None,
 ) -> LocalizeResult:
     """Localize every scan of ``bag`` in the map ``map_path``; write ``out_dir`` (module docstring).
 
@@ -439,9 +448,12 @@ def localize_recording(
         progress: tqdm bars on stderr for reading, calibration and localization.
         info: called with one line for each thing used (bag, scanner, map, surface,
             calibration).
+        warn: called with a warning line (default ``info``): scans the model was trained on,
+            localized anyway with ``allow_trained_scans``.
 
     Raises:
-        MapkitError: bad input (one line; nothing written).
+        MapkitError: bad input, or scans the ``model`` was trained on without
+            ``allow_trained_scans`` (one line; nothing written).
     """
     from mapkit.fileio import atomic_directory, check_writable
     from mapkit.formats import json_safe, tum_text
@@ -460,6 +472,7 @@ def localize_recording(
         out, [bag_path, map_p] + ([Path(opts.calibration)] if opts.calibration else [])
     )
     m = load_map(map_p)
+    doc: dict[str, Any] | None = None
     if opts.model is not None:  # a model of another map proposes places of that map
         from mapkit.scans.synth import grid_sha256
 
@@ -490,6 +503,14 @@ def localize_recording(
     say(f"map      {map_p}: {m.grid.shape[1]} x {m.grid.shape[0]} cells of {m.resolution_m:g} m")
     if n == 0:
         raise UsageError(f"{bag_path}: no scans on {scans.topic} to localize")
+    trained_scans: dict[str, Any] | None = None
+    if doc is not None:  # no scoring a model on the scans it trained on (mapkit train --real)
+        from mapkit.scans.scanids import check_trained_scans
+
+        trained_scans = check_trained_scans(
+            doc.get("real_scans"), str(opts.model), stamps, scans.ranges_m[picked],
+            allow=opts.allow_trained_scans, warn=warn or say,
+        )  # fmt: skip
     prepared = prepare_recording_localizer(
         bag_path, m, scanner, scans.topic, opts, progress=progress, info=say
     )
@@ -531,6 +552,7 @@ def localize_recording(
         "surface": surface,
         "simulated_recording": simulated,
         "window": opts.window.record(scans.stamp_ns, picked),
+        "trained_scans": trained_scans,
         "counts": {
             "scans_in_topic": n_total,
             "scans": n,

@@ -14,16 +14,16 @@ two different scans has probability about ``n**2 / 2**65``).
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mapkit.errors import UsageError
+from mapkit.errors import MapkitError, UsageError
 
-__all__ = ["SCAN_ID_DEFINITION", "TrainedOverlap", "scan_ids", "trained_scan_overlap"]
+__all__ = ["SCAN_ID_DEFINITION", "TrainedOverlap", "check_trained_scans", "scan_ids", "trained_scan_overlap"]
 
 #: What :func:`scan_ids` digests, in words (datasets and checkpoints record it).
 SCAN_ID_DEFINITION = (
@@ -109,3 +109,38 @@ def trained_scan_overlap(real_scans: Sequence[Mapping[str, Any]] | None, ids: Ar
             if bag not in bags:
                 bags.append(bag)
     return TrainedOverlap(trained, tuple(bags))
+
+
+def check_trained_scans(
+    real_scans: Sequence[Mapping[str, Any]] | None,
+    model: str,
+    stamps_ns: ArrayLike,
+    ranges_m: ArrayLike,
+    *,
+    allow: bool = False,
+    warn: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Refuse to score a model on scans it was trained on (``mapkit localize``, ``evaluate``).
+
+    ``real_scans`` is the model's ``checkpoint["real_scans"]``; the scans about to be scored
+    are ``stamps_ns (N,)`` and ``ranges_m (N, B)`` as read from the recording. When any of
+    them was trained on: without ``allow`` a one-line :class:`~mapkit.errors.MapkitError`
+    (:meth:`TrainedOverlap.message`), with it one loud warning line to ``warn``. Returns
+    summary.json's ``trained_scans`` record: ``trained_on``, ``scans``, ``bags``, ``allowed``
+    (whether ``--allow-trained-scans`` was given). A model trained on synthetic scans only
+    costs nothing (no id is computed).
+    """
+    t = np.asarray(stamps_ns).reshape(-1)
+    if real_scans:
+        ov = trained_scan_overlap(real_scans, scan_ids(t, ranges_m))
+    else:
+        ov = TrainedOverlap(np.zeros(t.shape[0], dtype=bool), ())
+    if ov.count and not allow:
+        raise MapkitError(ov.message(model))
+    if ov.count and warn is not None:
+        warn(
+            f"WARNING: --model {model} was trained on {ov.count} of these scans (labelled from "
+            f"{', '.join(ov.bags)}); scoring them anyway (--allow-trained-scans): the figures are not "
+            "those of unseen scans"
+        )
+    return {**ov.as_dict(), "allowed": bool(allow)}
