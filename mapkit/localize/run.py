@@ -15,7 +15,9 @@ atomically (:func:`mapkit.fileio.atomic_directory`):
 * ``initialpose.mcap``: every localized scan (confident or not: the ``confident`` column
   and the covariance say how far to trust it) as a ``geometry_msgs/msg/PoseWithCovarianceStamped``
   on ``/initialpose`` in the ``map`` frame, in time order, stamped with the scan
-  (:func:`mapkit.recordings.writer.write_initial_poses`); what nav2's AMCL takes;
+  (:func:`mapkit.recordings.writer.write_initial_poses`); what nav2's AMCL takes. A fix whose
+  refinement was too poorly constrained to give a covariance (NaN in poses.csv's empty
+  ``cov_*`` fields) is left out: AMCL cannot take it (``counts.no_covariance`` says how many);
 * ``calibration.json``: the :class:`~mapkit.localize.calibrate.Calibration` used (reuse it
   with ``calibration=``);
 * ``summary.json``: counts (scans, localized, confident, ambiguous, not localized by
@@ -529,6 +531,8 @@ def localize_recording(
         reasons[kind] = reasons.get(kind, 0) + 1
     loc_idx = np.flatnonzero(localized)
     loc_idx = loc_idx[np.argsort(stamps[loc_idx], kind="stable")]  # time order
+    has_cov = np.isfinite(hyp.covariance[loc_idx]).all(axis=(1, 2))
+    pose_idx = loc_idx[has_cov]  # initialpose.mcap: the fixes with a covariance
     files = (POSES_CSV, POSES_TUM, INITIALPOSE_MCAP, CALIBRATION_JSON, SUMMARY_JSON)
     summary: dict[str, Any] = {
         "format": _SUMMARY_FORMAT,
@@ -560,6 +564,7 @@ def localize_recording(
             "confident": int(hyp.confident.sum()),
             "ambiguous": int(hyp.ambiguous.sum()),
             "not_localized": int(n - localized.sum()),
+            "no_covariance": int((~has_cov).sum()),
             "not_localized_reasons": reasons,
         },
         "calibration": prepared.calibration_summary(),
@@ -572,7 +577,7 @@ def localize_recording(
         best = hyp.best()
         (tmp / POSES_TUM).write_text(tum_text(stamps[loc_idx], best[loc_idx]), encoding="utf-8")
         write_initial_poses(
-            tmp / INITIALPOSE_MCAP, stamps[loc_idx], best[loc_idx], hyp.covariance[loc_idx], frame_id="map"
+            tmp / INITIALPOSE_MCAP, stamps[pose_idx], best[pose_idx], hyp.covariance[pose_idx], frame_id="map"
         )
         cal.save(tmp / CALIBRATION_JSON)
         t_end = time.perf_counter()
