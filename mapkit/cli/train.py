@@ -143,9 +143,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if config.fresh_poses or not config.augment.is_noop():
         default = type(config.augment)().as_dict()
         fx = {k: v for k, v in config.augment.as_dict().items() if v != default[k]}
-        say(
-            f"data    {'fresh poses every epoch' if config.fresh_poses else 'stored scans'}; effects {fx or 'none'}"
-        )
+        what = f"effects {fx or 'none'}"
+        if args.sensor_profile is not None:
+            a = config.augment
+            what = (
+                f"the effects of the sensor profile {args.sensor_profile} (noise {100 * a.noise_sigma_m:.1f} cm, "
+                f"bias {100 * a.range_bias_m:+.1f} cm, objects in {100 * a.obstacle_fraction:.0f} % of scans, "
+                f"vanished structure in {100 * a.vanished_fraction:.0f} %, a no-return table)"
+            )
+        say(f"data    {'fresh poses every epoch' if config.fresh_poses else 'stored scans'}; {what}")
     if config.real:
         say(
             f"real    {', '.join(config.real)}: {100 * config.real_ratio:g} % of every batch "
