@@ -142,7 +142,8 @@ class TrainConfig:
             raise UsageError(f"heading must be auto, known or estimate, got {self.heading!r}")
         if not (isinstance(self.real_ratio, (int, float)) and 0.0 <= self.real_ratio < 1.0):
             raise UsageError(f"--real-ratio must be a share in [0, 1), got {self.real_ratio!r}")
-        if isinstance(self.real, str) or not all(isinstance(p, str) and p for p in self.real):
+        real: object = self.real  # a library caller may pass one path as a plain string
+        if not isinstance(real, tuple) or not all(isinstance(p, str) and p for p in real):
             raise UsageError(f"real must be a tuple of dataset paths, got {self.real!r}")
 
     def model_config(self, ring_beams: int) -> ModelConfig:
