@@ -10,6 +10,7 @@ from pathlib import Path
 
 from mapkit.cli.common import (
     Parser,
+    add_sensor_profile_option,
     given_or_recorded,
     help_formatter,
     non_negative_float,
@@ -49,6 +50,7 @@ _CORRELATIVE_ONLY = (
     ("surface", "--surface"),
     ("calibration", "--calibration"),
     ("calibration_scans", "--calibration-scans"),
+    ("sensor_profile", "--sensor-profile"),
 )
 
 
@@ -132,6 +134,7 @@ def _cmd(args: argparse.Namespace) -> int:
             seed=args.seed,
             window=window,
             allow_trained_scans=args.allow_trained_scans,
+            sensor_profile=args.sensor_profile,
         )
 
     def warn(msg: str) -> None:
@@ -288,6 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="synthetic scans of the map to calibrate the confident rule on, at least 20 (default 400)",
     )
+    add_sensor_profile_option(g3, " for the confident rule's calibration scans")
     g3.add_argument(
         "--seed", type=non_negative_int, default=0, help="seed of the calibration scans (default %(default)s)"
     )

@@ -131,8 +131,14 @@ class EvaluateOptions:
     # score scans the model was trained on (checkpoint["real_scans"], mapkit train --real), with a
     # warning; without it they are refused before any localizing
     allow_trained_scans: bool = False
+    # the calibration scans get the effects of this mapkit fit-sensor profile (not with calibration)
+    sensor_profile: Path | None = None
 
     def __post_init__(self) -> None:
+        if self.sensor_profile is not None and self.calibration is not None:
+            raise UsageError(
+                "--sensor-profile says how to calibrate; --calibration loads one already made: give one"
+            )
         if not isinstance(self.window, ScanWindow):
             raise UsageError(f"window must be a ScanWindow, got {self.window!r}")
         if not isinstance(self.allow_trained_scans, bool):
@@ -304,12 +310,12 @@ def evaluate_recording(
         raise UsageError(f"--method hybrid: {model}: not a full-pose model (trained with the heading known)")
     device = resolve_device(opts.device) if method == "net" and not staged else None
     if staged:
-        from mapkit.localize.calibrate import CalibrationOptions
+        from mapkit.localize.calibrate import calibration_options
         from mapkit.localize.setup import surface_for
 
         surface_for(opts.surface, False)  # a bad --surface is refused before any work
-        if opts.calibration is None:
-            CalibrationOptions(n_scans=opts.calibration_scans, seed=opts.seed)  # refuses bad counts
+        if opts.calibration is None:  # refuses bad counts and a bad profile before any work
+            calibration_options(opts.calibration_scans, opts.seed, opts.sensor_profile)
         if map_path is None:
             raise UsageError(f"--method {method} needs the map: evaluate BAG --map map.yaml")
     # refuse an existing report, or one below a file, before any work
@@ -557,7 +563,7 @@ def _localize_staged(
     from tqdm import tqdm
 
     from mapkit.evaluate.metrics import CalibrationFigures, LocalizerDecisions
-    from mapkit.localize.calibrate import CalibrationOptions
+    from mapkit.localize.calibrate import calibration_options
     from mapkit.localize.setup import prepare_localizer, surface_for
     from mapkit.threads import choose_threads
 
@@ -572,7 +578,7 @@ def _localize_staged(
     cal_opts = (
         None
         if opts.calibration is not None
-        else CalibrationOptions(n_scans=opts.calibration_scans, seed=opts.seed)
+        else calibration_options(opts.calibration_scans, opts.seed, opts.sensor_profile, scanner)
     )
     n_cal = cal_opts.n_scans if cal_opts is not None else 0
     with tqdm(

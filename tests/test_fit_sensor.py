@@ -240,3 +240,28 @@ def test_synth_simulate_and_localizability_take_the_profile(
     assert rc == 0, capsys.readouterr().err
     doc = json.loads((loc / "localizability.json").read_text())
     assert SensorEffects.from_dict(doc["options"]["effects"]) == prof.effects
+
+
+def test_localize_and_evaluate_calibrate_with_the_profile(
+    drive: dict[str, object], profile_path: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+
+    from mapkit.evaluate.cli import main as evaluate_main
+
+    bag, map_yaml = str(drive["bag"]), str(drive["map_yaml"])
+    out = tmp_path / "loc"
+    rc = main(["localize", bag, "--map", map_yaml, "--sensor-profile", str(profile_path), "--limit", "20",
+               "-o", str(out), *FAST])  # fmt: skip
+    assert rc == 0, capsys.readouterr().err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["options"]["sensor_profile"] == str(profile_path)
+    # a loaded calibration is already calibrated: the profile cannot change it
+    rc = main(["localize", bag, "--map", map_yaml, "--sensor-profile", str(profile_path), "--calibration",
+               str(out / "calibration.json"), "-o", str(tmp_path / "again"), *FAST])  # fmt: skip
+    _one_line(capsys, rc, "--sensor-profile")
+    rep = tmp_path / "rep"
+    rc = evaluate_main([bag, "--map", map_yaml, "--method", "correlative", "--sensor-profile",
+                        str(profile_path), "--limit", "20", "-o", str(rep), *FAST])  # fmt: skip
+    assert rc == 0, capsys.readouterr().err
+    assert json.loads((rep / "summary.json").read_text())["options"]["sensor_profile"] == str(profile_path)

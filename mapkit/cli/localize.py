@@ -9,6 +9,7 @@ from pathlib import Path
 from mapkit.cli.common import (
     Parser,
     add_run_options,
+    add_sensor_profile_option,
     given_or_recorded,
     help_formatter,
     positive_int,
@@ -54,6 +55,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         seed=args.seed,
         window=window_from_args(args),
         allow_trained_scans=args.allow_trained_scans,
+        sensor_profile=args.sensor_profile,
     )
     map_path = given_or_recorded(args.map, ("clean_map",), "map", "mapkit localize BAG --map map_clean.yaml")
     out: Path = args.output if args.output is not None else default_output(args.bag)
@@ -149,4 +151,5 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         help="synthetic scans of the map to calibrate the confident rule on, at least 20 "
         "(default %(default)s)",
     )
+    add_sensor_profile_option(g2, " for the confident rule's calibration scans")
     p.set_defaults(func=_cmd_localize)

@@ -36,7 +36,14 @@ from mapkit.localize.pipeline import MapLocalizer
 from mapkit.scans.effects import SensorEffects, deployment_effects
 from mapkit.scans.scanner import ScannerModel
 
-__all__ = ["Calibration", "CalibrationOptions", "calibrate", "choose_thresholds", "scanner_sha256"]
+__all__ = [
+    "Calibration",
+    "CalibrationOptions",
+    "calibrate",
+    "calibration_options",
+    "choose_thresholds",
+    "scanner_sha256",
+]
 
 _FORMAT = "mapkit-confidence-calibration/1"
 
@@ -68,6 +75,26 @@ class CalibrationOptions:
             raise UsageError(f"calibration needs at least 20 scans, got {n!r}")
         if not 0.5 <= self.target_precision < 1.0:
             raise UsageError(f"target precision must lie in [0.5, 1), got {self.target_precision!r}")
+
+
+def calibration_options(
+    n_scans: int, seed: int, sensor_profile: str | Path | None = None, scanner: ScannerModel | None = None
+) -> CalibrationOptions:
+    """The options of ``--calibration-scans N --seed S [--sensor-profile P]``: the calibration
+    scans get the profile's fitted effects instead of :func:`deployment_effects` (the profile
+    is checked against ``scanner``, the recording's).
+
+    Raises:
+        MapkitError: a bad count, an unreadable profile or one of another scanner (one line).
+    """
+    if sensor_profile is None:
+        return CalibrationOptions(n_scans=n_scans, seed=seed)
+    from mapkit.scans.profile import load_profile
+
+    prof = load_profile(sensor_profile)
+    if scanner is not None:
+        prof.check_scanner(scanner, what="the recording")
+    return CalibrationOptions(n_scans=n_scans, seed=seed, effects=prof.effects)
 
 
 @dataclass(frozen=True)

@@ -457,8 +457,16 @@ def match_effects(real: Measurement, synth: Measurement, effects: SensorEffects)
     if effects.vanished_fraction * k_van > 1.0:
         sectors = int(min(MAX_VANISHED, math.ceil(sectors * effects.vanished_fraction * k_van)))
     bias = effects.range_bias_m + (float(rs["noise"]["bias_m"]) - float(ss["noise"]["bias_m"]))
+    # once (nearly) every scan has vanished sectors, the share of longer beams is matched by their width
+    width = effects.vanished_width_m
+    if effects.vanished_fraction * k_van >= 0.95:
+        rl = rs["shares_of_beams_with_map_surface"]["longer"]
+        sl = ss["shares_of_beams_with_map_surface"]["longer"]
+        k_w = _ratio(rl, sl)
+        width = (min(width[0] * k_w, 5.0), min(width[1] * k_w, 5.0))
     return dataclasses.replace(
         effects,
+        vanished_width_m=width,
         obstacle_fraction=obj,
         people_max=max(people, 1),
         vanished_fraction=van,
@@ -604,18 +612,11 @@ def fit_sensor(
         MapkitError: bad input, or a recording that cannot be localized in the map (no or too
             few confident fixes), in one line, with nothing written.
     """
-    from tqdm import tqdm
-
     from mapkit.fileio import check_writable, sha256_file
-    from mapkit.localize.calibrate import CalibrationOptions
-    from mapkit.localize.pipeline import workers_for
-    from mapkit.localize.setup import prepare_localizer, surface_for
+    from mapkit.localize.run import LocalizeOptions, prepare_recording_localizer
     from mapkit.occupancy.occmap import load_map
-    from mapkit.progress import bar_to
     from mapkit.recordings.laserscans import read_scans
-    from mapkit.recordings.trajectories import read_map_frame
     from mapkit.scans.synth import grid_sha256
-    from mapkit.threads import choose_threads
 
     t0 = time.perf_counter()
     opts = options or FitOptions()
@@ -638,22 +639,18 @@ def fit_sensor(
     stamps = np.asarray(scans.stamp_ns[idx], dtype=np.int64)
     sc = scans.scanner
     say(f"bag      {bag_p}: {scans.topic}, {idx.size} of {len(scans)} scans ({opts.window.describe()})")
-    say(f"scanner  {sc.name}: {sc.beam_count} beams over {math.degrees(sc.fov_rad):.1f} deg, "
-        f"{sc.range_min_m:g}-{sc.range_max_m:g} m")  # fmt: skip
-    simulated = read_map_frame(bag_p) is not None
-    surface = surface_for("auto", simulated)
-    workers = choose_threads(opts.threads)
-    cal_opts = (
-        None if opts.calibration else CalibrationOptions(n_scans=opts.calibration_scans, seed=opts.seed)
+    say(
+        f"scanner  {sc.name}: {sc.beam_count} beams over {math.degrees(sc.fov_rad):.1f} deg, "
+        f"{sc.range_min_m:g}-{sc.range_max_m:g} m"
     )
-    with tqdm(total=cal_opts.n_scans if cal_opts else 0, unit="scan", desc="calibrate",
-              disable=not progress or cal_opts is None, leave=False) as bar:  # fmt: skip
-        loc, cal = prepare_localizer(
-            m, sc, surface=surface, calibration=opts.calibration, calibration_options=cal_opts,
-            workers=workers, progress=bar_to(bar),
-        )  # fmt: skip
-    with tqdm(total=idx.size, unit="scan", desc="localize", disable=not progress, leave=False) as bar:
-        hyp = loc.localize_parallel(ranges, workers=workers_for(idx.size, workers), progress=bar_to(bar))
+    lopts = LocalizeOptions(
+        method="correlative", scan_topic=opts.scan_topic, base_frame=opts.base_frame,
+        calibration=opts.calibration, calibration_scans=opts.calibration_scans, threads=opts.threads,
+        seed=opts.seed,
+    )  # fmt: skip
+    prepared = prepare_recording_localizer(bag_p, m, sc, scans.topic, lopts, progress=progress, info=say)
+    simulated, cal = prepared.simulated, prepared.calibration
+    hyp, _workers = prepared.localize(ranges, progress=progress)
     assert hyp.confident is not None and hyp.ambiguous is not None
     keep = hyp.confident & ~hyp.ambiguous & hyp.localized()
     k = int(keep.sum())

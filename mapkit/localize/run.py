@@ -169,6 +169,8 @@ class LocalizeOptions:
             construction; two different limits are refused).
         allow_trained_scans: localize scans the ``model`` was trained on (its checkpoint's
             ``real_scans``, ``mapkit train --real``) with a warning; without it they are refused.
+        sensor_profile: a profile of ``mapkit fit-sensor``: the calibration scans get its
+            effects instead of the hand-chosen ones (not with ``calibration``).
     """
 
     method: str = "correlative"
@@ -183,9 +185,15 @@ class LocalizeOptions:
     limit: int | None = None
     window: ScanWindow = field(default_factory=ScanWindow)
     allow_trained_scans: bool = False
+    sensor_profile: Path | None = None
 
     def __post_init__(self) -> None:
         from mapkit.localize.setup import ALL_METHODS
+
+        if self.sensor_profile is not None and self.calibration is not None:
+            raise UsageError(
+                "--sensor-profile says how to calibrate; --calibration loads one already made: give one"
+            )
 
         if self.method not in ALL_METHODS:
             raise UsageError(f"unknown method {self.method!r} (known: {', '.join(ALL_METHODS)})")
@@ -228,6 +236,7 @@ class LocalizeOptions:
     def as_dict(self) -> dict[str, Any]:
         d = {k: getattr(self, k) for k in self.__dataclass_fields__}
         d["calibration"] = None if self.calibration is None else str(self.calibration)
+        d["sensor_profile"] = None if self.sensor_profile is None else str(self.sensor_profile)
         d["window"] = self.window.as_dict()
         return d
 
@@ -390,7 +399,7 @@ def prepare_recording_localizer(
     """
     from tqdm import tqdm
 
-    from mapkit.localize.calibrate import CalibrationOptions
+    from mapkit.localize.calibrate import calibration_options
     from mapkit.localize.decide import DecisionRule
     from mapkit.localize.setup import prepare_localizer, surface_for
     from mapkit.recordings.trajectories import read_map_frame
@@ -411,8 +420,8 @@ def prepare_recording_localizer(
     say(f"method   {opts.method}, refinement surface {surface} ({why})")
 
     workers = choose_threads(opts.threads)
-    cal_opts = None if opts.calibration is not None else CalibrationOptions(
-        n_scans=opts.calibration_scans, seed=opts.seed
+    cal_opts = None if opts.calibration is not None else calibration_options(
+        opts.calibration_scans, opts.seed, opts.sensor_profile, scanner
     )  # fmt: skip
     with tqdm(
         total=cal_opts.n_scans if cal_opts else 0, unit="scan", desc="calibrate",
