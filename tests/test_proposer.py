@@ -259,6 +259,86 @@ def test_onnx_export_of_the_full_pose_model_matches_torch(odd: dict[str, Path], 
     assert props["heading"] == "estimated" and props["inputs"] == "ranges"
 
 
+# ----------------------------------------------------------------------------- onnxruntime backend
+
+
+def _check_same_proposals(a: tuple[NDArray, NDArray], b: tuple[NDArray, NDArray]) -> None:
+    """Same proposals in the same order: poses within 1e-4 m and 1e-5 rad, probabilities within 1e-4."""
+    (pa, ca), (pb, cb) = a, b
+    assert pa.shape == pb.shape and ca.shape == cb.shape
+    np.testing.assert_allclose(pa, pb, atol=1e-4, rtol=0)
+    np.testing.assert_allclose(ca[..., :2], cb[..., :2], atol=1e-4, rtol=0)
+    assert np.abs(wrap_angle(ca[..., 2] - cb[..., 2])).max() < 1e-5
+
+
+def test_onnx_and_torch_backends_give_the_same_proposals(odd: dict[str, Path]) -> None:
+    pytest.importorskip("onnxruntime")
+    m = load_map(odd["map"])
+    poses = sample_poses(m, 24, np.random.default_rng(11), clearance_m=0.3, heading="uniform")
+    r = _scans(m, SCANNER_360, poses)
+    r[0, :30] = np.inf  # no returns, and a NaN, go into the graph as they are
+    r[1, 5] = np.nan
+    by = {b: NetProposer(odd["model"], SCANNER_360, k=8, min_ratio=0.0, backend=b) for b in ("torch", "onnx")}
+    assert by["torch"].backend == "torch" and by["onnx"].backend == "onnx"
+    auto = NetProposer(odd["model"], SCANNER_360)  # onnxruntime for small calls, torch for large ones
+    assert auto.backend == "auto" and auto.engine_for(1) == "onnx" and auto.engine_for(1000) == "torch"
+    _check_same_proposals(by["torch"].proposals(r), by["onnx"].proposals(r))
+    for i in (0, 5):  # one scan per call, the pipeline's case
+        _check_same_proposals(by["torch"].proposals(r[i : i + 1]), by["onnx"].proposals(r[i : i + 1]))
+    # the kept laser poses (min_ratio, near duplicates dropped) are the same too
+    kept = {b: NetProposer(odd["model"], SCANNER_360, backend=b).propose_batch(r, None) for b in by}
+    for t, o in zip(kept["torch"], kept["onnx"], strict=True):
+        assert t.shape == o.shape
+        np.testing.assert_allclose(t[:, :2], o[:, :2], atol=1e-4)
+    empty = by["onnx"].proposals(np.zeros((0, SCANNER_360.beam_count)))
+    assert empty[0].shape == (0, 8) and empty[1].shape == (0, 8, 3)
+
+
+def test_onnx_backend_without_onnxruntime_is_a_one_line_error(
+    odd: dict[str, Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import sys
+
+    from mapkit.errors import UsageError
+
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # `import onnxruntime` raises ImportError
+    with pytest.raises(UsageError, match="needs onnxruntime") as info:
+        NetProposer(odd["model"], SCANNER_360, backend="onnx")
+    assert "\n" not in str(info.value)
+    auto = NetProposer(odd["model"], SCANNER_360)
+    assert auto.backend == "torch" and auto.engine_for(1) == "torch"  # auto falls back
+    with pytest.raises(UsageError, match="one of auto, torch, onnx"):
+        NetProposer(odd["model"], SCANNER_360, backend="tensorrt")
+
+
+def _worker_proposals(prop: NetProposer, r: NDArray) -> tuple[str, bool, tuple[NDArray, NDArray]]:
+    """In a spawned worker: where the unpickled proposer runs these scans, whether it had to
+    export (torch's exporter imports onnx), its proposals."""
+    import sys
+
+    return prop.engine_for(len(r)), "onnx" in sys.modules, prop.proposals(r)
+
+
+def test_the_onnx_backend_survives_pickling_into_a_worker(odd: dict[str, Path]) -> None:
+    import multiprocessing
+    import pickle
+    from concurrent.futures import ProcessPoolExecutor
+
+    pytest.importorskip("onnxruntime")
+    prop = NetProposer(odd["model"], SCANNER_360, k=6, min_ratio=0.0, mass=0.9)  # backend auto
+    back = pickle.loads(pickle.dumps(prop))
+    assert (back.backend, back.k, back.min_ratio, back.mass, back.threads) == ("auto", 6, 0.0, 0.9, 1)
+    m = load_map(odd["map"])
+    poses = sample_poses(m, 8, np.random.default_rng(2), clearance_m=0.3, heading="uniform")
+    r = _scans(m, SCANNER_360, poses)
+    want = NetProposer(odd["model"], SCANNER_360, k=6, backend="torch").proposals(r)
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        engine, exported, got = pool.submit(_worker_proposals, prop, r).result(timeout=120)
+    # the graph travelled with the proposer: the worker built its session without exporting
+    assert engine == "onnx" and not exported
+    _check_same_proposals(want, got)
+
+
 # ------------------------------------------------------------------------------------------ commands
 
 

@@ -40,7 +40,7 @@ from mapkit.train.checkpoint import CheckpointError, load_model
 from mapkit.train.model import PoseNet
 from mapkit.train.preprocess import InputSpec, TargetNorm, preprocess_ranges_torch
 
-__all__ = ["OPSET", "ExportWrapper", "export_onnx"]
+__all__ = ["OPSET", "ExportWrapper", "export_onnx", "proposer_graph"]
 
 OPSET = 18
 """ONNX opset; 18 is the first with ScatterElements(reduction="min"), the ring merge."""
@@ -114,6 +114,22 @@ class ProposerWrapper(nn.Module):
         return poses.to(torch.float32), p
 
 
+def proposer_graph(net: Any, spec: InputSpec, k: int) -> bytes:
+    """A proposal network as serialized ONNX bytes (opset :data:`OPSET`, dynamic batch axis):
+    input ``ranges`` ``(N, B)`` float32 raw metres, outputs ``poses`` ``(N, k, 3)`` float32 and
+    ``scores`` ``(N, k)``, the preprocessing and the decoding inside. ``mapkit export`` adds the
+    metadata to it; :class:`~mapkit.train.infer.NetProposer` runs it in onnxruntime as it is."""
+    import onnx
+
+    wrapper = ProposerWrapper(net, spec, k).eval()
+    ranges = torch.full((3, spec.beams), spec.range_max_m / 2.0, dtype=torch.float32)
+    dynamic = {"ranges": {0: "batch"}, "poses": {0: "batch"}, "scores": {0: "batch"}}
+    model = onnx.load_from_string(_trace(wrapper, (ranges,), ["ranges"], ["poses", "scores"], dynamic))
+    _drop_branch_output_shapes(model.graph)
+    data: bytes = model.SerializeToString()
+    return data
+
+
 def _export_proposer(checkpoint_path: str | Path, out: Path, proposals: int) -> Path:
     from mapkit.errors import UsageError
     from mapkit.train.proposer import load_proposer
@@ -122,12 +138,8 @@ def _export_proposer(checkpoint_path: str | Path, out: Path, proposals: int) -> 
         raise UsageError(f"--proposals must be >= 1, got {proposals}")
     net, spec, _ = load_proposer(checkpoint_path)
     k = min(proposals, net.grid.n_classes)
-    wrapper = ProposerWrapper(net, spec, k).eval()
-    ranges = torch.full((3, spec.beams), spec.range_max_m / 2.0, dtype=torch.float32)
-    dynamic = {"ranges": {0: "batch"}, "poses": {0: "batch"}, "scores": {0: "batch"}}
-    data = _trace(wrapper, (ranges,), ["ranges"], ["poses", "scores"], dynamic)
     return _finish(
-        data,
+        proposer_graph(net, spec, k),
         out,
         spec,
         "estimated",
