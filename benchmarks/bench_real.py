@@ -327,7 +327,11 @@ def main() -> None:
         evaluate_model(*job)
     # every model measured in this work directory, this run's and earlier runs' (other rows, seeds)
     results = [
-        json.loads(p.read_text()) for name in pairs for p in sorted((args.work / name).glob("*_s*.json"))
+        json.loads(p.read_text())
+        for name in pairs
+        for row in ROWS
+        for p in sorted((args.work / name).glob(f"{row}_s*.json"))
+        if p.stem.removeprefix(f"{row}_s").isdigit()
     ]
     prep = {}
     for name in pairs:
