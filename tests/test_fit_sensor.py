@@ -94,29 +94,15 @@ def test_fit_sensor_command_localizes_and_writes_profile_and_picture(
     assert prof.fitted_from["confident_fixes"] >= 100
     _check_recovered(prof.effects, prof.measured)
     prof.check_scanner(read_scans(drive["bag"]).scanner)  # type: ignore[arg-type]
-    # the time window: the first half only
-    half = Path(drive["dir"]) / "half.yaml"  # type: ignore[arg-type]
-    rc = main(
-        [
-            "fit-sensor",
-            str(drive["bag"]),
-            "--map",
-            str(drive["map_yaml"]),
-            "--until",
-            "0.5",
-            "-o",
-            str(half),
-            *FAST,
-        ]
-    )
-    assert rc == 0
-    h = load_profile(half)
-    assert h.fitted_from["scans_read"] == 80
-    assert h.fitted_from["window"]["until"] == "0.5"
-    # with the ground truth, for the comparison only: the mount residual is measured (and small)
+    # the time window (the first half only) and, for the comparison only, the ground truth: the
+    # mount residual is measured (and small)
     gt = Path(drive["dir"]) / "gt.yaml"  # type: ignore[arg-type]
     assert main(["fit-sensor", str(drive["bag"]), "--map", str(drive["map_yaml"]), "--use-ground-truth",
-                 "--limit", "60", "-o", str(gt), *FAST]) == 0  # fmt: skip
+                 "--until", "0.5", "-o", str(gt), *FAST]) == 0  # fmt: skip
+    h = load_profile(gt)
+    assert h.fitted_from["scans_read"] == 80
+    assert h.fitted_from["window"]["until"] == "0.5"
+    assert h.fitted_from["ground_truth_used"] is True
     mount = load_profile(gt).measured["mount"]
     assert mount["observable"] is True and abs(mount["x_m"]) < 0.05 and abs(mount["yaw_deg"]) < 1.0
 
