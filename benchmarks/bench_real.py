@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import subprocess
 import sys
@@ -46,6 +45,7 @@ from typing import Any
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))  # bench_localize: the one proposal-recall measurement
 ROOT = HERE.parent
 SHARED = ROOT.parent / "shared" / "data"
 VENV_BIN = Path(sys.executable).parent
@@ -197,24 +197,6 @@ def _model_path(job: tuple[str, dict[str, Path], str, int]) -> Path:
     return inputs["dir"] / f"{row}_s{seed}.pt"
 
 
-def _proposal_recall(model: Path, bag: Path, errors_csv: Path) -> dict[str, float]:
-    from mapkit.evaluate.report import read_errors_csv
-    from mapkit.recordings.laserscans import read_scans
-    from mapkit.train.infer import NetProposer
-    from mapkit.train.proposer import proposal_recall
-
-    scans = read_scans(bag)
-    table = read_errors_csv(errors_csv)
-    with_gt = np.isfinite(table.gt_poses[:, 0])
-    at = {int(s): i for i, s in enumerate(scans.stamp_ns)}
-    idx = [at[int(s)] for s in table.stamp_ns[with_gt]]
-    _, cand = NetProposer(model, scans.scanner, k=16, min_ratio=0.0).proposals(scans.ranges_m[idx])
-    rec = proposal_recall(
-        cand, table.gt_poses[with_gt], (1, 4, 16), xy_m=REACH_XY_M, yaw_rad=math.radians(REACH_YAW_DEG)
-    )
-    return {f"K={k}": v for k, v in rec.items()}
-
-
 def _latency(loc: Any, ranges: np.ndarray) -> dict[str, float]:
     loc.localize(ranges[:2])
     lat = []
@@ -233,6 +215,7 @@ def _latency(loc: Any, ranges: np.ndarray) -> dict[str, float]:
 
 def evaluate_model(name: str, inputs: dict[str, Path], row: str, seed: int) -> dict[str, Any]:
     import torch
+    from bench_localize import _proposal_recall
 
     from mapkit.evaluate.compare import compare_methods
     from mapkit.evaluate.run import EvaluateOptions
