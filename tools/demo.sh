@@ -52,18 +52,30 @@ echo "== 8. localize the same drive with nothing but the map (mapkit localize: g
 "$root/$VENV/bin/evaluate" apartment_run.mcap --map apartment.yaml --method correlative -o apartment_report_correlative --force --quiet
 
 echo
-echo "== 9. the full-pose network: a dataset with every heading, a short training (${DEMO_FULL_MIN:=3} min), then"
-echo "      the simulated drive localized with --method net beside --method correlative, on the same scans"
-"$mapkit" synth --map apartment.yaml --n 50000 --seed 0 --heading uniform -o apartment_ds_uniform --force --quiet
-"$mapkit" train apartment_ds_uniform -o apartment_full.pt --time-budget-min "$DEMO_FULL_MIN" --fresh-poses --force --quiet
+echo "== 9. the robot's own drive: 120 s with noise, dropped beams, people and things the map no longer holds"
+"$mapkit" simulate --map apartment.yaml --duration 120 --seed 5 --noise-sigma 0.02 --dropout 0.03 --obstacles 0.3 \
+    --vanished 0.3 --people 4 -o apartment_robot.mcap --force --quiet
+
+echo
+echo "== 10. fit the sensor to the first half of that drive (no ground truth read) and label its scans with the map"
+"$mapkit" fit-sensor apartment_robot.mcap --map apartment.yaml --until 0.5 -o apartment_sensor.yaml --force --quiet
+"$mapkit" label apartment_robot.mcap --map apartment.yaml --until 0.5 -o apartment_labelled --force --quiet
+
+echo
+echo "== 11. the full-pose network: a dataset with every heading, a short training (${DEMO_FULL_MIN:=3} min) with the"
+echo "      fitted profile and the labelled first half, then the held-out second half with --method net and correlative"
+"$mapkit" synth --map apartment.yaml --scanner-from apartment_robot.mcap --n 50000 --seed 0 --heading uniform \
+    -o apartment_ds_uniform --force --quiet
+"$mapkit" train apartment_ds_uniform -o apartment_full.pt --time-budget-min "$DEMO_FULL_MIN" --fresh-poses \
+    --sensor-profile apartment_sensor.yaml --real apartment_labelled --force --quiet
 "$mapkit" export apartment_full.pt -o apartment_full.onnx --force
-"$root/$VENV/bin/evaluate" apartment_run.mcap --map apartment.yaml --model apartment_full.pt --method net,correlative \
-    -o apartment_report_methods --force --quiet
+"$root/$VENV/bin/evaluate" apartment_robot.mcap --map apartment.yaml --model apartment_full.pt --method net,correlative \
+    --from 0.5 -o apartment_report_methods --force --quiet
 
 intel="$root/../shared/data/intel"
 if [ -f "$intel/intel_map.yaml" ]; then
     echo
-    echo "== 10. the real Intel Research Lab from ../shared/data: clean its map, localize all 910 real scans, evaluate"
+    echo "== 12. the real Intel Research Lab from ../shared/data: clean its map, localize all 910 real scans, evaluate"
     "$mapkit" clean "$intel/intel_map.yaml" -o intel_clean.yaml --force
     "$mapkit" localize "$intel/intel.mcap" --map intel_clean.yaml -o intel_localized --force --quiet
     "$root/$VENV/bin/evaluate" "$intel/intel.mcap" --map intel_clean.yaml --method correlative -o intel_report --force --quiet
@@ -72,5 +84,6 @@ fi
 echo
 echo "demo done: everything is in $root/$out/; the evaluation reports are $root/$out/apartment_report/index.html"
 echo "(the network) and $root/$out/apartment_report_correlative/index.html (the map alone; intel_report/ for the real lab);"
-echo "apartment_report_methods/index.html compares the full-pose network with the correlative search"
+echo "apartment_report_methods/index.html compares the full-pose network with the correlative search on the"
+echo "held-out half of the robot's drive; apartment_sensor.png shows the fitted sensor profile"
 echo "(also: *_before_after.png, apartment_ds/preview.png, apartment_model.curves.png, apartment_model.worst.png)"
