@@ -385,7 +385,6 @@ def fit_effects(meas: Measurement) -> SensorEffects:
     table = np.where(thin, by_range[:, None], table)
     table = np.clip(np.nan_to_num(table, nan=0.0), 0.0, 1.0)
     obj, van = st["objects"], st["vanished"]
-    n = max(int(st["scans"]), 1)
     obj_frac = float(obj["scans_with_objects"])
     per = meas.objects_per_scan[meas.objects_per_scan > 0]
     people_max = int(np.clip(math.ceil(np.quantile(per, 0.9)) if per.size else 1, 1, MAX_SLOTS))
@@ -407,7 +406,6 @@ def fit_effects(meas: Measurement) -> SensorEffects:
     if th[1] is not None and th[2] is not None:
         lo = float(np.clip(th[1] + res_m, 0.1, 1.0))
         depth = (lo, float(np.clip(th[2] + 2 * res_m, lo, 1.0)))
-    del n
     return SensorEffects(
         noise_sigma_m=float(a),
         noise_sigma_rel=float(b),
@@ -570,12 +568,19 @@ class FitOptions:
     min_fixes: int = MIN_FIXES
 
     def __post_init__(self) -> None:
-        if isinstance(self.calibration_scans, bool) or self.calibration_scans < 20:
-            raise UsageError(f"the calibration needs at least 20 scans, got {self.calibration_scans!r}")
-        if self.threads is not None and self.threads < 1:
-            raise UsageError(f"threads must be a whole number >= 1, got {self.threads!r}")
         if self.min_fixes < 1:
             raise UsageError(f"min_fixes must be >= 1, got {self.min_fixes!r}")
+        self.localize_options()  # the shared checks: base frame, calibration, threads, seed
+
+    def localize_options(self) -> Any:
+        """The :class:`~mapkit.localize.run.LocalizeOptions` of the correlative run (checked)."""
+        from mapkit.localize.run import LocalizeOptions
+
+        return LocalizeOptions(
+            method="correlative", scan_topic=self.scan_topic, base_frame=self.base_frame,
+            calibration=self.calibration, calibration_scans=self.calibration_scans, threads=self.threads,
+            seed=self.seed,
+        )  # fmt: skip
 
 
 @dataclass(frozen=True, eq=False)
@@ -613,7 +618,7 @@ def fit_sensor(
             few confident fixes), in one line, with nothing written.
     """
     from mapkit.fileio import check_writable, sha256_file
-    from mapkit.localize.run import LocalizeOptions, prepare_recording_localizer
+    from mapkit.localize.run import prepare_recording_localizer
     from mapkit.occupancy.occmap import load_map
     from mapkit.recordings.laserscans import read_scans
     from mapkit.scans.synth import grid_sha256
@@ -643,12 +648,9 @@ def fit_sensor(
         f"scanner  {sc.name}: {sc.beam_count} beams over {math.degrees(sc.fov_rad):.1f} deg, "
         f"{sc.range_min_m:g}-{sc.range_max_m:g} m"
     )
-    lopts = LocalizeOptions(
-        method="correlative", scan_topic=opts.scan_topic, base_frame=opts.base_frame,
-        calibration=opts.calibration, calibration_scans=opts.calibration_scans, threads=opts.threads,
-        seed=opts.seed,
-    )  # fmt: skip
-    prepared = prepare_recording_localizer(bag_p, m, sc, scans.topic, lopts, progress=progress, info=say)
+    prepared = prepare_recording_localizer(
+        bag_p, m, sc, scans.topic, opts.localize_options(), progress=progress, info=say
+    )
     simulated, cal = prepared.simulated, prepared.calibration
     hyp, _workers = prepared.localize(ranges, progress=progress)
     assert hyp.confident is not None and hyp.ambiguous is not None

@@ -82,28 +82,22 @@ def profile_png(
     ax.set_title("noise by range (beams within the threshold)", fontsize=9)
     ax.legend(fontsize=8)
 
-    ax = fig.add_subplot(gs[1, 1])
-    e = real.range_edges_m
-    mid = 0.5 * (e[:-1] + e[1:])
-    for meas, c, label in ((real, "k", "real"), (synth, "tab:red", "synthetic")):
-        ax.plot(mid, 100 * np.asarray(meas.stats["no_return"]["rate_by_range"]), "o-", c=c, label=label, ms=4)
-    ax.set_xscale("log")
-    ax.set_xlabel("map range (m)")
-    ax.set_ylabel("no return (%)")
-    ax.set_title("no return where the map has a surface, by range", fontsize=9)
-    ax.legend(fontsize=8)
-
-    ax = fig.add_subplot(gs[1, 2])
-    ie = real.incidence_edges_deg
-    imid = 0.5 * (ie[:-1] + ie[1:])
-    for meas, c, label in ((real, "k", "real"), (synth, "tab:red", "synthetic")):
-        ax.plot(
-            imid, 100 * np.asarray(meas.stats["no_return"]["rate_by_incidence"]), "o-", c=c, label=label, ms=4
-        )
-    ax.set_xlabel("angle of incidence on the wall (deg)")
-    ax.set_ylabel("no return (%)")
-    ax.set_title("no return by incidence", fontsize=9)
-    ax.legend(fontsize=8)
+    for col, edges, key, xlabel, title, log in (
+        (1, real.range_edges_m, "rate_by_range", "map range (m)",
+         "no return where the map has a surface, by range", True),
+        (2, real.incidence_edges_deg, "rate_by_incidence", "angle of incidence on the wall (deg)",
+         "no return by incidence", False),
+    ):  # fmt: skip
+        ax = fig.add_subplot(gs[1, col])
+        mid = 0.5 * (edges[:-1] + edges[1:])
+        for meas, c, label in ((real, "k", "real"), (synth, "tab:red", "synthetic")):
+            ax.plot(mid, 100 * np.asarray(meas.stats["no_return"][key]), "o-", c=c, label=label, ms=4)
+        if log:
+            ax.set_xscale("log")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("no return (%)")
+        ax.set_title(title, fontsize=9)
+        ax.legend(fontsize=8)
 
     ax = fig.add_subplot(gs[1, 3])
     bins = np.linspace(0, 0.6, 25).tolist()
