@@ -104,11 +104,13 @@ def _cmd(args: argparse.Namespace) -> int:
                 )
         # map_path None: the map the model was trained on (recorded in the checkpoint)
     elif args.model is not None:
-        raise UsageError("--model is for --method net or hybrid; the correlative method needs only --map")
-    if "correlative" in methods or (map_path is None and len(methods) > 1):
+        raise UsageError(f"--model is for --method net or hybrid; {methods[0]} needs only --map")
+    map_only = [m for m in methods if m in ("correlative", "retrieval")]
+    if map_only or (map_path is None and len(methods) > 1):
         map_path = given_or_recorded(
-            args.map, ("clean_map",), "map", "--method correlative needs one: evaluate BAG --map map.yaml"
-        )
+            args.map, ("clean_map",), "map",
+            f"--method {(map_only or methods)[0]} needs one: evaluate BAG --map map.yaml",
+        )  # fmt: skip
     if args.batch_size < 1:
         raise UsageError(f"--batch-size must be >= 1, got {args.batch_size}")
     if args.threads is not None and args.threads < 1:
@@ -236,7 +238,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="net: the network from mapkit train (needs --model or one in mapkit.yaml; a full-pose model's "
         "proposals are refined, scored and decided like the correlative ones); correlative: global "
         "correlative matching in the map, nothing trained; hybrid: the full-pose network, and the "
-        "correlative search for the scans it leaves unconfident. Several, comma-separated "
+        "correlative search for the scans it leaves unconfident; retrieval: the scan matched against "
+        "scans rendered from the map on a lattice, nothing trained. Several, comma-separated "
         "(net,correlative): each on the same scans, one report comparing them (default: net when "
         "--model is given or neither --model nor --map is, correlative when --map is given without --model)",
     )

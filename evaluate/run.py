@@ -206,8 +206,8 @@ def resolve_method(method: str, model: object) -> str:
         raise UsageError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
     if method in ("net", "hybrid") and model is None:
         raise UsageError(f"--method {method} needs a model: evaluate BAG --method {method} --model model.pt")
-    if method == "correlative" and model is not None:
-        raise UsageError("--model is for --method net or hybrid; the correlative method needs only --map")
+    if method in ("correlative", "retrieval") and model is not None:
+        raise UsageError(f"--model is for --method net or hybrid; {method} needs only --map")
     return method
 
 
@@ -305,7 +305,7 @@ def evaluate_recording(
 
         ckpt = load_checkpoint(Path(model))  # read once: its kind picks the path, its dataset the map
     proposer = ckpt is not None and ckpt.get("kind") == "proposer"
-    staged = method in ("correlative", "hybrid") or (method == "net" and proposer)
+    staged = method in ("correlative", "hybrid", "retrieval") or (method == "net" and proposer)
     if method == "hybrid" and not proposer:
         raise UsageError(f"--method hybrid: {model}: not a full-pose model (trained with the heading known)")
     device = resolve_device(opts.device) if method == "net" and not staged else None

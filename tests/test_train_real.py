@@ -90,7 +90,8 @@ def test_train_with_real_scans_records_the_scans_it_trained_on(
     world: dict[str, Path], tmp_path: Path
 ) -> None:
     out = tmp_path / "real.pt"
-    assert _run(["train", str(world["syn"]), "-o", str(out), *ONE_EPOCH, "--real", str(world["label"])]) == 0
+    assert _run(["train", str(world["syn"]), "-o", str(out), *ONE_EPOCH, "--real", str(world["label"]),
+                 "--real-ratio", "0.25"]) == 0  # fmt: skip
     doc = load_checkpoint(out)
     lab = open_dataset(world["label"])
     assert lab.scan_ids is not None and lab.stamps_ns is not None

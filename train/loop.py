@@ -94,7 +94,7 @@ class TrainConfig:
     fresh_poses: bool = False  # new training poses every epoch, raycast in the dataset's map
     real: tuple[str, ...] = ()  # labelled real datasets (mapkit label) mixed into the full-pose
     # model's batches (mapkit.train.real); empty: synthetic scans only
-    real_ratio: float = 0.25  # the share of each batch drawn from the real scans, in [0, 1)
+    real_ratio: float = 0.05  # the share of each batch drawn from the real scans, in [0, 1)
 
     @classmethod
     def preset_config(cls, name: str, **overrides: Any) -> TrainConfig:

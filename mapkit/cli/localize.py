@@ -30,6 +30,7 @@ EXAMPLES = """examples:
   mapkit localize robot_bag/ --scan-topic /scan_front --base-frame base_footprint --threads 2 -o out/
   mapkit localize intel.mcap --map intel_clean.yaml --method net --model intel_full.pt -o out/net
   mapkit localize intel.mcap --map intel_clean.yaml --method hybrid --model intel_full.pt -o out/hybrid
+  mapkit localize intel.mcap --map intel_clean.yaml --method retrieval -o out/retrieval  # nothing trained
 """
 
 
@@ -113,8 +114,9 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         metavar="METHOD",
         help="correlative: global correlative matching in the map, needs nothing trained; net: the "
         "full-pose network's proposals, refined, scored and decided like the correlative ones; "
-        "hybrid: the network, and the correlative search for the scans it leaves unconfident "
-        "(default %(default)s)",
+        "hybrid: the network, and the correlative search for the scans it leaves unconfident; "
+        "retrieval: the scan matched against scans rendered from the map on a lattice, nothing "
+        "trained (default %(default)s)",
     )
     g2.add_argument(
         "--model",

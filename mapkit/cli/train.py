@@ -303,9 +303,10 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
     real.add_argument(
         "--real-ratio",
         type=_ratio,
-        default=0.25,
+        default=0.05,
         metavar="R",
-        help="the share of each training batch drawn from the real scans, in [0, 1) (default %(default)s)",
+        help="the share of each training batch drawn from the real scans, in [0, 1) (default "
+        "%(default)s: on Intel's held-out half 0.05 scored 67.7 %% where 0.25 scored 36.7 %%, docs/real_world.md)",
     )
     net = p.add_argument_group("network (default: the preset's)")
     net.add_argument("--arch", choices=["resnet", "shallow"], help="the paper's resnet or its shallow model")

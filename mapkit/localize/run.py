@@ -149,8 +149,9 @@ class LocalizeOptions:
 
     Attributes:
         method: ``"correlative"`` (needs nothing but the map), ``"net"`` (the full-pose
-            network's proposals, then the shared stages) or ``"hybrid"`` (the network, and the
-            correlative search for the scans it leaves unconfident); both need ``model``.
+            network's proposals, then the shared stages), ``"hybrid"`` (the network, and the
+            correlative search for the scans it leaves unconfident; both need ``model``) or
+            ``"retrieval"`` (scans rendered from the map matched to the scan; the map alone).
         model: the full-pose model (``mapkit train`` on a ``--heading uniform`` dataset).
         scan_topic: the LaserScan topic (``None``: the bag's only one).
         base_frame: the robot base frame; the laser mount is ``base_frame -> laser`` from
@@ -188,7 +189,7 @@ class LocalizeOptions:
     sensor_profile: Path | None = None
 
     def __post_init__(self) -> None:
-        from mapkit.localize.setup import ALL_METHODS
+        from mapkit.localize.setup import ALL_METHODS, MAP_ONLY_METHODS
 
         if self.sensor_profile is not None and self.calibration is not None:
             raise UsageError(
@@ -197,9 +198,9 @@ class LocalizeOptions:
 
         if self.method not in ALL_METHODS:
             raise UsageError(f"unknown method {self.method!r} (known: {', '.join(ALL_METHODS)})")
-        if self.method == "correlative" and self.model is not None:
-            raise UsageError("--model is for --method net or hybrid; correlative needs only the map")
-        if self.method != "correlative":
+        if self.method in MAP_ONLY_METHODS and self.model is not None:
+            raise UsageError(f"--model is for --method net or hybrid; {self.method} needs only the map")
+        if self.method not in MAP_ONLY_METHODS:
             if self.model is None:
                 raise UsageError(
                     f"--method {self.method} needs --model (a full-pose model from mapkit train)"

@@ -18,12 +18,16 @@ from mapkit.localize.refine import Surface
 from mapkit.occupancy.occmap import OccupancyMap
 from mapkit.scans.scanner import ScannerModel
 
-__all__ = ["ALL_METHODS", "build_localizer", "prepare_localizer", "surface_for"]
+__all__ = ["ALL_METHODS", "MAP_ONLY_METHODS", "build_localizer", "prepare_localizer", "surface_for"]
 
 #: Every method of the shared stages: ``net`` (the full-pose network's proposals) and
 #: ``hybrid`` (the network first, the correlative search for scans it leaves unconfident)
-#: need a proposer model (``mapkit train`` on a ``--heading uniform`` dataset).
-ALL_METHODS = ("correlative", "net", "hybrid")
+#: need a proposer model (``mapkit train`` on a ``--heading uniform`` dataset);
+#: ``correlative`` (the global search) and ``retrieval`` (scans rendered from the map,
+#: :mod:`mapkit.localize.retrieval`) need only the map.
+ALL_METHODS = ("correlative", "net", "hybrid", "retrieval")
+#: The methods that need nothing trained.
+MAP_ONLY_METHODS = ("correlative", "retrieval")
 
 
 def surface_for(choice: str, simulated: bool) -> Surface:
@@ -50,13 +54,22 @@ def build_localizer(
 ) -> MapLocalizer:
     """The stages for ``method`` (uncalibrated: the default decision rule).
 
-    ``net`` and ``hybrid`` load the proposer ``model`` (torch is imported only then).
+    ``net`` and ``hybrid`` load the proposer ``model`` (torch is imported only then);
+    ``retrieval`` renders the map on its lattice (a few seconds).
     """
     if method not in ALL_METHODS:
         raise UsageError(f"method must be one of {', '.join(ALL_METHODS)}, got {method!r}")
     options = LocalizerOptions(surface=surface)
+    if method in MAP_ONLY_METHODS and model is not None:
+        raise UsageError(f"--model is for --method net or hybrid; {method} needs only the map")
     if method == "correlative":
         return MapLocalizer(m, scanner, options=options)
+    if method == "retrieval":
+        from mapkit.localize.retrieval import RetrievalProposer
+
+        loc = MapLocalizer(m, scanner, RetrievalProposer(m, scanner), options)
+        loc.method = "retrieval"
+        return loc
     if model is None:
         raise UsageError(f"--method {method} needs --model (a full-pose model from mapkit train)")
     from mapkit.fileio import sha256_file
@@ -96,7 +109,7 @@ def prepare_localizer(
         calibration_options: how to calibrate when calibrating now.
         workers: processes for the calibration.
         progress: called with the number of calibration scans done.
-        method: ``correlative``, ``net`` or ``hybrid`` (:func:`build_localizer`).
+        method: ``correlative``, ``net``, ``hybrid`` or ``retrieval`` (:func:`build_localizer`).
         model: the proposer checkpoint for ``net`` and ``hybrid``.
 
     Raises:

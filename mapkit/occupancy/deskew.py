@@ -146,7 +146,8 @@ def _long_pieces(m: OccupancyMap, min_span_m: float) -> BoolArray:
     occ = m.occupied_mask
     if min_span_m <= 0 or not occ.any():
         return occ
-    _, labels, stats, _ = cv2.connectedComponentsWithStats(occ.astype(np.uint8), connectivity=8)
+    _, labels_cv, stats, _ = cv2.connectedComponentsWithStats(occ.astype(np.uint8), connectivity=8)
+    labels = np.asarray(labels_cv, dtype=np.intp)
     span_m = np.hypot(stats[:, cv2.CC_STAT_WIDTH], stats[:, cv2.CC_STAT_HEIGHT]) * m.resolution_m
     keep = span_m >= min_span_m
     keep[0] = False
@@ -260,7 +261,7 @@ def _histogram_mod90(angle_deg: FloatArray, weight: FloatArray) -> FloatArray:
     wrapped = np.concatenate([hist[-half:], hist, hist[:half]])
     smooth = np.convolve(wrapped, kernel / kernel.sum(), mode="valid")
     total = float(smooth.sum())
-    return smooth / total if total > 0 else smooth
+    return np.asarray(smooth / total if total > 0 else smooth, dtype=np.float64)
 
 
 def _local_directions(e: _Evidence) -> tuple[FloatArray, FloatArray]:

@@ -420,7 +420,8 @@ def slice_mesh(
     if closed.any():
         occupied |= _solid_cells(seg_g[closed], height_px, width_px)
 
-    n_labels, labels = cv2.connectedComponents((~occupied).astype(np.uint8), connectivity=4)
+    n_labels, labels_cv = cv2.connectedComponents((~occupied).astype(np.uint8), connectivity=4)
+    labels = np.asarray(labels_cv, dtype=np.intp)
     outside = np.zeros(n_labels, dtype=bool)
     for edge in (labels[0], labels[-1], labels[:, 0], labels[:, -1]):
         outside[edge] = True
