@@ -12,20 +12,25 @@ every scan is matched against those renderings.
 * **The rendering**: one ring of rays per lattice position over the full circle at the
   scanner's angular increment (:class:`mapkit.scans.raycast.Raycaster`), so every heading's
   scan is a slice of the ring (the scanner's beams, to the nearest ring ray).
-* **The descriptor** (:func:`describe`): the field of view cut into ``sectors`` equal sectors,
-  each the log of the median of its returns (a sector with none reads the range limit). The
-  median keeps a dropped beam, a person or a vanished sector of a beam or two from moving it;
-  the log makes a sector's error relative to its range.
-* **The search**: a shortlist by L1 distance (`faiss <https://github.com/facebookresearch/faiss>`_
-  ``IndexFlat(METRIC_L1)``, exact), then re-ranked by a truncated distance
-  ``sum_j min(d_j^2, tau^2)`` (a sector that the real world changed counts at most ``tau^2``:
-  a robust, M-estimator-like cost), then greedy non-maximum suppression to ``k`` distinct
-  places (``distinct_xy_m`` apart or ``distinct_yaw_deg`` turned).
+* **The descriptor** (:func:`describe`): the field of view cut into sectors of ``sector_deg``,
+  each the log of a low quantile (``quantile``, 0.2) of its returns (a sector with none reads
+  the range cap). Real beams depart from the map mostly by reading *longer* (8-13 % of the
+  beams of the real pairs: open doors, glass, furniture moved; ``mapkit fit-sensor``) and
+  seldom shorter (0.6-2 %), so a low quantile follows the map's nearest structure where the
+  median moved with them (the truth in the shortlist of 81 % of CSAIL's scans with the median,
+  every one of the 0.1-0.2 quantiles' top 16 proposals more: ``docs/training.md``); the log
+  makes a sector's error relative to its range.
+* **The search**: a shortlist of ``shortlist`` by L1 distance between descriptors (`faiss
+  <https://github.com/facebookresearch/faiss>`_, ``IndexIVFFlat`` or exact ``IndexFlat``),
+  re-ranked beam by beam against the rendered ring by the truncated distance
+  ``sum_b min((log r_b - log r^_b)^2, tau^2)`` over the beams with a return (a beam the real
+  world changed counts at most ``tau^2``: an M-estimator), then greedy non-maximum suppression
+  to ``k`` distinct places (``distinct_xy_m`` apart or ``distinct_yaw_deg`` turned).
 
-Measured on the second halves of the real recordings (``benchmarks/bench_retrieval.py``), the
-true pose within 0.3 m and 10 deg of one of the first K = 1 / 4 / 16 proposals: see
-``docs/training.md``. Memory: ``positions x headings x sectors`` float32 (Intel lab, 6,300
-positions x 72 headings x 30 sectors: 54 MB); building it takes a few seconds.
+Measured on the second halves of the real recordings (``benchmarks/bench_retrieval.py``): see
+``docs/training.md``. Memory: ``positions x headings x sectors`` float32 descriptors and the
+``positions x ring`` float32 rendering (Intel lab, 6,300 positions x 72 headings x 30
+sectors and 360 rays: 65 MB); building it takes 4-8 s on one thread.
 
 Frames: proposals are laser poses ``T_map_laser`` in the map frame. This module imports
 numpy at module level only (faiss when an index is built).
@@ -45,7 +50,15 @@ from mapkit.localize.score import no_return_mask
 from mapkit.occupancy.occmap import OccupancyMap
 from mapkit.scans.scanner import ScannerModel
 
-__all__ = ["RetrievalIndex", "RetrievalParams", "RetrievalProposer", "describe", "lattice_positions"]
+__all__ = [
+    "RetrievalIndex",
+    "RetrievalParams",
+    "RetrievalProposer",
+    "beam_logs",
+    "describe",
+    "distinct_places",
+    "lattice_positions",
+]
 
 #: the descriptor's shortest range: nearer returns (the robot's own body, a hand) read as this
 MIN_RANGE_M = 0.2
@@ -61,6 +74,7 @@ class RetrievalParams:
         heading_step_deg: lattice spacing of the headings (must divide 360).
         clearance_m: least distance of a lattice position to the nearest non-free cell.
         sector_deg: the descriptor's sector width (sectors = field of view / this, rounded).
+        quantile: which quantile of a sector's returns describes it, in ``[0, 1]``.
         range_cap_m: ranges beyond this (and no returns) read as it (``None``: the scanner's
             range limit, at most 30 m).
         index: ``"ivf"`` (faiss ``IndexIVFFlat``: the descriptors in ``sqrt(P * H)`` k-means
@@ -68,7 +82,9 @@ class RetrievalParams:
             recall) or ``"flat"`` (every descriptor compared: exact).
         nprobe: cells an ``ivf`` search visits.
         shortlist: candidates taken by the L1 search before the robust re-ranking.
-        tau: the truncation of the robust distance (log range: 0.3 is a 35 % range error).
+        rerank: ``"beams"`` (every beam against the rendered ring) or ``"sectors"`` (the
+            descriptors again, with the truncated distance).
+        tau: the truncation of the robust distance (log range: 0.5 is a 65 % range error).
         k: proposals returned (distinct places).
         distinct_xy_m: two proposals closer than this and ...
         distinct_yaw_deg: ... turned less than this are one place.
@@ -78,11 +94,13 @@ class RetrievalParams:
     heading_step_deg: float = 5.0
     clearance_m: float = 0.15
     sector_deg: float = 6.0
+    quantile: float = 0.2
     range_cap_m: float | None = None
     index: str = "ivf"
     nprobe: int = 64
     shortlist: int = 1024
-    tau: float = 0.3
+    rerank: str = "beams"
+    tau: float = 0.5
     k: int = 16
     distinct_xy_m: float = 0.5
     distinct_yaw_deg: float = 20.0
@@ -104,6 +122,10 @@ class RetrievalParams:
         n_h = 360.0 / self.heading_step_deg
         if abs(n_h - round(n_h)) > 1e-9:
             raise UsageError(f"retrieval heading_step_deg must divide 360, got {self.heading_step_deg}")
+        if not (isinstance(self.quantile, (int, float)) and 0.0 <= self.quantile <= 1.0):
+            raise UsageError(f"retrieval quantile must be in [0, 1], got {self.quantile!r}")
+        if self.rerank not in ("beams", "sectors"):
+            raise UsageError(f"retrieval rerank must be 'beams' or 'sectors', got {self.rerank!r}")
         if self.index not in ("ivf", "flat"):
             raise UsageError(f"retrieval index must be 'ivf' or 'flat', got {self.index!r}")
         for name in ("shortlist", "k", "nprobe"):
@@ -141,11 +163,16 @@ def _sector_index(beams: int, sectors: int) -> NDArray[np.intp]:
 
 
 def describe(
-    ranges_m: NDArray[np.floating[Any]], scanner: ScannerModel, sectors: int, range_cap_m: float
+    ranges_m: NDArray[np.floating[Any]],
+    scanner: ScannerModel,
+    sectors: int,
+    range_cap_m: float,
+    quantile: float = 0.5,
 ) -> NDArray[np.float32]:
     """Scans ``(N, B)`` metres (``inf``/NaN/0 = no return) -> ``(N, sectors)`` float32 descriptors:
-    per sector the log of the median return, clipped to ``[MIN_RANGE_M, range_cap_m]``; a sector
-    without a return reads ``log(range_cap_m)``."""
+    per sector the log of the ``quantile`` of its returns (0.5: the median; interpolated),
+    clipped to ``[MIN_RANGE_M, range_cap_m]``; a sector without a return reads
+    ``log(range_cap_m)``."""
     r = np.asarray(ranges_m, dtype=np.float32)
     if r.ndim != 2 or r.shape[1] != scanner.beam_count:
         raise UsageError(f"scans must be (N, {scanner.beam_count}) ranges, got {r.shape}")
@@ -154,16 +181,31 @@ def describe(
     v = np.where(ok, np.clip(r, MIN_RANGE_M, range_cap_m), np.nan).astype(np.float32)
     v = np.concatenate([v, np.full((r.shape[0], 1), np.nan, np.float32)], axis=1)
     grouped = np.sort(v[:, _sector_index(scanner.beam_count, sectors)], axis=2)  # (N, sectors, S), NaN last
-    count = (~np.isnan(grouped)).sum(axis=2, keepdims=True)  # the median of c sorted values:
-    lo = np.take_along_axis(grouped, np.maximum(count - 1, 0) // 2, axis=2)[..., 0]  # s[(c - 1) // 2]
-    hi = np.take_along_axis(grouped, count // 2, axis=2)[..., 0]  # and s[c // 2], averaged
-    med = np.where(count[..., 0] > 0, 0.5 * (lo + hi), np.float32(range_cap_m))
+    count = (~np.isnan(grouped)).sum(axis=2, keepdims=True)
+    pos = quantile * np.maximum(count - 1, 0)  # the quantile of c sorted values, interpolated
+    lo_i = np.floor(pos).astype(np.intp)
+    lo = np.take_along_axis(grouped, lo_i, axis=2)[..., 0]
+    hi = np.take_along_axis(grouped, np.ceil(pos).astype(np.intp), axis=2)[..., 0]
+    frac = (pos - lo_i)[..., 0].astype(np.float32)
+    med = np.where(count[..., 0] > 0, lo + frac * (hi - lo), np.float32(range_cap_m))
     return np.log(med).astype(np.float32)
 
 
+def beam_logs(
+    ranges_m: NDArray[np.floating[Any]], scanner: ScannerModel, range_cap_m: float
+) -> NDArray[np.float32]:
+    """Scans ``(N, B)`` -> ``(N, B)`` float32 log ranges clipped as :func:`describe` does; NaN
+    where a beam has no return (it is left out of the beam re-ranking)."""
+    r = np.asarray(ranges_m, dtype=np.float32)
+    with np.errstate(invalid="ignore"):
+        ok = ~no_return_mask(r, scanner) & (r > 0)
+    return np.where(ok, np.log(np.clip(r, MIN_RANGE_M, range_cap_m)), np.nan).astype(np.float32)
+
+
 class RetrievalIndex:
-    """The map rendered on the lattice: poses ``(P * H, 3)`` ``T_map_laser`` (heading-major)
-    and their descriptors ``(P * H, D)`` float32, searched by L1 with faiss (``params.index``).
+    """The map rendered on the lattice: poses ``(P * H, 3)`` ``T_map_laser`` (heading-major),
+    their descriptors ``(P * H, D)`` float32, searched by L1 with faiss (``params.index``), and
+    the rendered rings ``(P, R)`` (log range) the shortlist is re-ranked against.
 
     Raises:
         UsageError: the map has no lattice position (no free space with the clearance).
@@ -196,7 +238,10 @@ class RetrievalIndex:
         beam_at = np.round((heads[:, None] + ang[None, :]) / ring_step).astype(np.int64) % n_ring  # (H, B)
         desc = np.empty((params.headings, xy.shape[0], self.sectors), dtype=np.float32)
         for h in range(params.headings):  # one vectorized rendering per heading
-            desc[h] = describe(ring[:, beam_at[h]], scanner, self.sectors, self.range_cap_m)
+            desc[h] = describe(ring[:, beam_at[h]], scanner, self.sectors, self.range_cap_m, params.quantile)
+        self._beam_at = beam_at
+        ring[~np.isfinite(ring)] = self.range_cap_m
+        self._ring_log = np.log(np.clip(ring, MIN_RANGE_M, self.range_cap_m)).astype(np.float32)
         yaw = np.arctan2(np.sin(heads), np.cos(heads))
         self.poses = np.column_stack([np.tile(xy, (params.headings, 1)), np.repeat(yaw, xy.shape[0])])
         self.descriptors = np.ascontiguousarray(desc.reshape(-1, self.sectors))
@@ -206,7 +251,7 @@ class RetrievalIndex:
 
     @property
     def nbytes(self) -> int:
-        return int(self.descriptors.nbytes + self.poses.nbytes)
+        return int(self.descriptors.nbytes + self.poses.nbytes + self._ring_log.nbytes)
 
     def _index(self) -> Any:
         if self._faiss is None:
@@ -230,10 +275,15 @@ class RetrievalIndex:
         return self._faiss
 
     def search(
-        self, queries: NDArray[np.float32], yaw_rad: NDArray[np.float64] | None = None
+        self,
+        queries: NDArray[np.float32],
+        yaw_rad: NDArray[np.float64] | None = None,
+        beams_log: NDArray[np.float32] | None = None,
     ) -> list[NDArray[np.float64]]:
         """Descriptors ``(N, D)`` -> per scan ``(K_i, 3)`` distinct ``T_map_laser`` proposals, best
-        first. ``yaw_rad`` ``(N,)``: the laser's heading where known (proposals within 10 deg)."""
+        first. ``yaw_rad`` ``(N,)``: the laser's heading where known (then only the two nearest
+        lattice headings are searched, exactly); ``beams_log`` ``(N, B)``: the scans'
+        :func:`beam_logs` for the beam re-ranking (``None``: the sectors re-rank)."""
         import faiss
 
         p = self.params
@@ -244,7 +294,7 @@ class RetrievalIndex:
             n_short = min(p.shortlist, self.descriptors.shape[0])
             _, nn = self._index().search(q, n_short)
             for i in range(q.shape[0]):
-                out.append(self._rerank(q[i], nn[i][nn[i] >= 0]))
+                out.append(self._rerank(q[i], nn[i][nn[i] >= 0], None if beams_log is None else beams_log[i]))
             return out
         for i in range(q.shape[0]):  # known heading: the positions at the nearest lattice headings
             h = float(yaw_rad[i]) / (2 * math.pi / p.headings)
@@ -254,13 +304,20 @@ class RetrievalIndex:
             )
             d = np.abs(self.descriptors[cand] - q[i]).sum(axis=1)
             top = cand[np.argsort(d, kind="stable")[: p.shortlist]]
-            out.append(self._rerank(q[i], top))
+            out.append(self._rerank(q[i], top, None if beams_log is None else beams_log[i]))
         return out
 
-    def _rerank(self, q: NDArray[np.float32], nn: NDArray[np.int64]) -> NDArray[np.float64]:
+    def _rerank(
+        self, q: NDArray[np.float32], nn: NDArray[np.int64], qb: NDArray[np.float32] | None
+    ) -> NDArray[np.float64]:
         """Shortlist indices -> ``(K, 3)`` distinct proposals by the truncated distance."""
         p = self.params
-        d = np.minimum((self.descriptors[nn] - q) ** 2, np.float32(p.tau**2)).sum(axis=1)
+        if p.rerank == "beams" and qb is not None:
+            ref = self._ring_log[(nn % self.positions)[:, None], self._beam_at[nn // self.positions]]
+            e = np.minimum((ref - qb) ** 2, np.float32(p.tau**2))
+            d = np.where(np.isnan(qb), np.float32(0), e).sum(axis=1)
+        else:
+            d = np.minimum((self.descriptors[nn] - q) ** 2, np.float32(p.tau**2)).sum(axis=1)
         cand = self.poses[nn[np.argsort(d, kind="stable")]]
         return distinct_places(cand, p.k, p.distinct_xy_m, math.radians(p.distinct_yaw_deg))
 
@@ -315,5 +372,5 @@ class RetrievalProposer:
     ) -> list[NDArray[np.float64]]:
         """Scans ``(N, B)`` (and the laser's ``(N,)`` yaw where known) -> per scan ``(K_i, 3)``."""
         ix = self.index
-        q = describe(ranges_m, self.scanner, ix.sectors, ix.range_cap_m)
-        return ix.search(q, yaw_rad)
+        q = describe(ranges_m, self.scanner, ix.sectors, ix.range_cap_m, self.params.quantile)
+        return ix.search(q, yaw_rad, beam_logs(ranges_m, self.scanner, ix.range_cap_m))
