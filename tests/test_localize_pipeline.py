@@ -86,6 +86,44 @@ def test_a_scan_with_too_few_returns_is_not_localized_with_its_reason(apartment:
     assert np.all(np.isnan(hyp.poses[0]))
 
 
+def test_returns_clustered_within_a_metre_are_not_localized_with_their_reason(
+    apartment: MapLocalizer,
+) -> None:
+    """30 returns from one box 0.4 m ahead make 20+ returns but a few points after the search's
+    voxel decimation: that scan is "not localized" with why, the run goes on (issue 18)."""
+    _, scans = _scans(apartment.map, 1, seed=2)
+    clustered = np.full_like(scans, np.inf)
+    clustered[0, 80:110] = 0.4  # 30 beams ahead, within 0.2 m of each other
+    hyp = apartment.localize(np.vstack([clustered, scans]))
+    assert not hyp.localized()[0] and hyp.localized()[1]
+    assert hyp.reasons is not None and hyp.reasons[0].startswith(
+        "too few distinct returns (30 returns within"
+    )
+    assert np.all(np.isnan(hyp.poses[0])) and hyp.confident is not None and not hyp.confident[0]
+
+
+def test_a_corridor_whose_ends_are_out_of_range_gets_a_wide_finite_covariance() -> None:
+    """A straight 60 m corridor seen by a 4 m scanner: the refinement's normal matrix is singular
+    along it. The fix keeps a finite covariance as wide as the range along the corridor, is not
+    confident, and the scan is not lost (issue 18)."""
+    grid = np.full((44, 1204), OCCUPIED, dtype=np.int8)
+    grid[2:42, 2:1202] = FREE  # 2 m x 60 m at 5 cm
+    m = OccupancyMap(grid=grid, resolution_m=0.05)
+    short = ScannerModel(name="short", angles_rad=SCANNER.angles_rad, range_min_m=0.05, range_max_m=4.0)
+    loc = MapLocalizer(m, short, options=LocalizerOptions(surface="boundary"))
+    pose = np.array([[30.0, 1.1, 0.0]])
+    scan = ScanMaker(m, short, threads=1).scans_at(
+        short.laser_poses(pose), np.random.default_rng(0), encode=False
+    )
+    hyp = loc.localize(scan)
+    assert hyp.localized()[0] and hyp.covariance is not None and hyp.confident is not None
+    cov = hyp.covariance[0]
+    assert np.isfinite(cov).all() and np.all(np.linalg.eigvalsh(cov) > 0)
+    assert math.sqrt(cov[0, 0]) > 1.0 > math.sqrt(cov[1, 1])  # wide along the corridor, not across
+    assert not hyp.confident[0]
+    assert abs(hyp.best()[0, 1] - 1.1) < 0.05  # across the corridor it is well placed
+
+
 def test_parallel_workers_give_the_same_answers(
     apartment: MapLocalizer, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -42,6 +42,7 @@ __all__ = [
     "MatchResult",
     "SearchMap",
     "SearchParams",
+    "TooFewPoints",
     "angular_step_rad",
     "build_search_map",
     "decimate_points",
@@ -135,6 +136,11 @@ def max_pyramid(grid: np.ndarray, n_levels: int, low_pad: int = 0, high_pad: int
 
 
 # --------------------------------------------------------------------------- parameters
+class TooFewPoints(ValueError):
+    """A scan with too few points for the search, before or after the voxel decimation; the
+    message is the scan's not-localized reason."""
+
+
 @dataclass(frozen=True)
 class SearchParams:
     """Parameters of the global search (defaults chosen by measurement on Intel).
@@ -715,11 +721,15 @@ def _prepare(smap: SearchMap, points_laser_m: np.ndarray, params: SearchParams |
         raise ValueError("points_laser_m must be (M, 2)")
     pts = pts[np.isfinite(pts).all(axis=1)]
     if len(pts) < p.min_points:
-        raise ValueError(f"scan has {len(pts)} points < min_points={p.min_points}")
+        raise TooFewPoints(f"too few returns ({len(pts)} < {p.min_points})")
     step = angular_step_rad(pts, smap.resolution_m, p)
+    n_returns, spread_m = len(pts), float(np.ptp(pts, axis=0).max())
     pts = decimate_points(pts, p.voxel_m)
     if len(pts) < p.min_points:
-        raise ValueError(f"scan has {len(pts)} points after decimation < min_points={p.min_points}")
+        raise TooFewPoints(
+            f"too few distinct returns ({n_returns} returns within {spread_m:.2f} m make {len(pts)} "
+            f"points on a {p.voxel_m:g} m grid < {p.min_points})"
+        )
     yaws, full = _yaw_grid(step, p)
     c, s = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
     qx = c * pts[None, :, 0] - s * pts[None, :, 1]

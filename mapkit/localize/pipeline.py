@@ -52,6 +52,7 @@ if TYPE_CHECKING:
     from mapkit.localize.correlative import SearchParams
 
 __all__ = [
+    "DEGENERATE_STD_M",
     "SCANS_PER_WORKER",
     "CorrelativeProposer",
     "LocalizerOptions",
@@ -64,6 +65,10 @@ __all__ = [
 #: A spawned worker costs about a second to start (it rebuilds the localizer's tables), so
 #: :meth:`MapLocalizer.localize_parallel` uses at most one worker per this many scans.
 SCANS_PER_WORKER = 100
+
+#: A fix whose position standard deviation exceeds this along some direction (a corridor whose
+#: ends the scan cannot see) is never ``confident``.
+DEGENERATE_STD_M = 0.5
 
 
 def workers_for(n_scans: int, workers: int) -> int:
@@ -355,10 +360,18 @@ class MapLocalizer:
             d = decide(np.zeros((0, 3)), np.zeros(0), pts.shape[0], rule)
             return ScanFix(np.zeros((0, 3)), np.zeros(0), nan_cov, False, d.reason, False, False)
         yaw_laser = None if yaw_rad is None else yaw_rad + self._scanner.T_base_laser.yaw_rad
-        cand = candidates if candidates is not None else self.proposer.propose(pts, yaw_laser, ranges_m)
+        from mapkit.localize.correlative import TooFewPoints
+
+        try:
+            cand = candidates if candidates is not None else self.proposer.propose(pts, yaw_laser, ranges_m)
+        except TooFewPoints as e:  # returns clustered within a metre: not localized, with why
+            return ScanFix(np.zeros((0, 3)), np.zeros(0), nan_cov, False, str(e), False, False)
         fix, first = self._refine_score_decide(ranges_m, pts, cand)
         if self.fallback is not None and not fix.confident:
-            more = self.fallback.propose(pts, yaw_laser, ranges_m)
+            try:
+                more = self.fallback.propose(pts, yaw_laser, ranges_m)
+            except TooFewPoints:
+                more = np.zeros((0, 3))
             if more.shape[0]:
                 second = self._refine_score_decide(ranges_m, pts, more)[1]
                 both = (np.concatenate(pair) for pair in zip(first, second, strict=True))
@@ -377,8 +390,23 @@ class MapLocalizer:
         T_map_laser = ref.T_map_laser
         T_map_base = se2_compose(T_map_laser, self._T_laser_base)
         scores = self.scorer.score(ranges_m[None, :], T_map_base[None])[0]
-        refined = (T_map_base, scores, T_map_laser, ref.covariance)
+        refined = (T_map_base, scores, T_map_laser, self._bounded(ref.information, ref.covariance))
         return self._decide_refined(pts.shape[0], *refined), refined
+
+    def _bounded(self, info: NDArray[np.float64], cov: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Covariances ``(K, 3, 3)`` with a degenerate direction (a corridor whose ends are out of
+        range: a singular normal matrix, an infinite variance) made finite: the information plus
+        a prior as wide as the scanner's range in x, y and half a turn in yaw. Such a fix is
+        never ``confident`` (:data:`DEGENERATE_STD_M`)."""
+        bad = ~np.isfinite(cov).all(axis=(1, 2))
+        if not bad.any():
+            return cov
+        out = cov.copy()
+        wide = min(self._scanner.range_max_m, 100.0)
+        prior = np.diag([1.0 / wide**2, 1.0 / wide**2, 1.0 / math.pi**2])
+        info_ok = np.where(np.isfinite(info), info, 0.0)
+        out[bad] = np.linalg.inv(info_ok[bad] + prior)
+        return out
 
     def _decide_refined(
         self,
@@ -396,7 +424,11 @@ class MapLocalizer:
         if d.localized:
             b = int(order[0])
             cov = _covariance_of_base(cov_laser[b], T_map_laser[b], T_map_base[b]) + self._cov_floor
-        return ScanFix(T_map_base[order], scores[order], cov, d.localized, d.reason, d.ambiguous, d.confident)
+        # a position unknown by more than this along some direction is not a fix to hand on
+        sure = d.confident and bool(
+            np.isfinite(cov).all() and np.sqrt(np.linalg.eigvalsh(cov[:2, :2]).max()) <= DEGENERATE_STD_M
+        )
+        return ScanFix(T_map_base[order], scores[order], cov, d.localized, d.reason, d.ambiguous, sure)
 
     def localize_fixes(
         self, ranges_m: NDArray[np.float64], yaw_rad: NDArray[np.float64] | None
