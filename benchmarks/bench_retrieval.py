@@ -29,7 +29,6 @@ import argparse
 import json
 import math
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -38,28 +37,15 @@ from typing import Any
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
-SHARED = ROOT.parent / "shared" / "data"
-VENV_BIN = Path(sys.executable).parent
-PAIRS = {
-    "intel": (SHARED / "intel" / "intel.mcap", SHARED / "intel" / "intel_map.yaml"),
-    "csail": (SHARED / "bags" / "csail_ros1.bag", SHARED / "bags" / "csail_map.yaml"),
-}
-REACH_XY_M, REACH_YAW_DEG = 0.3, 10.0
+sys.path.insert(0, str(HERE))
+from bench_real import PAIRS, REACH_XY_M, REACH_YAW_DEG, SHARED, VENV_BIN, _run  # noqa: E402
+
 VARIANTS: dict[str, dict[str, Any]] = {
     "default": {},
     "median": {"quantile": 0.5},
     "sector_rerank": {"rerank": "sectors"},
     "flat_index": {"index": "flat"},
 }
-
-
-def _run(cmd: list[str], log: Path) -> None:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
-    with log.open("w") as f:
-        rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env, check=False).returncode
-    if rc != 0:
-        raise SystemExit(f"{' '.join(cmd)} failed ({rc}); see {log}")
 
 
 def evaluate_pair(name: str, work: Path) -> tuple[dict[str, Any], Path, Path]:
