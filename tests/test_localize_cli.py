@@ -168,14 +168,15 @@ def test_localize_writes_poses_near_the_ground_truth(
 
 def test_initialpose_bag_reads_back_with_rosbags(run_out: tuple[Path, str]) -> None:
     out, _ = run_out
-    rows = [r for r in read_csv(out / "poses.csv") if r["x_m"]]
+    rows = [r for r in read_csv(out / "poses.csv") if r["x_m"] and r["confident"] == "true"]
+    assert rows  # the apartment's scans are mostly confident
     ts = get_typestore(Stores.ROS2_HUMBLE)
     with AnyReader([out / "initialpose.mcap"], default_typestore=ts) as reader:
         assert [(c.topic, c.msgtype) for c in reader.connections] == [
             ("/initialpose", "geometry_msgs/msg/PoseWithCovarianceStamped")
         ]
         msgs = [(t, reader.deserialize(raw, c.msgtype)) for c, t, raw in reader.messages()]
-    assert len(msgs) == len(rows)  # every localized scan, confident or not
+    assert len(msgs) == len(rows)  # the confident fixes (--initialpose all: every localized scan)
     for (log_ns, msg), r in zip(msgs, rows, strict=True):
         stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
         assert stamp == log_ns == int(r["stamp_ns"])

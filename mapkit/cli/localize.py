@@ -31,6 +31,7 @@ EXAMPLES = """examples:
   mapkit localize intel.mcap --map intel_clean.yaml --method net --model intel_full.pt -o out/net
   mapkit localize intel.mcap --map intel_clean.yaml --method hybrid --model intel_full.pt -o out/hybrid
   mapkit localize intel.mcap --map intel_clean.yaml --method retrieval -o out/retrieval  # nothing trained
+  mapkit localize intel.mcap --map intel_clean.yaml --frame clean --initialpose all -o out/clean_frame
 """
 
 
@@ -57,6 +58,8 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         window=window_from_args(args),
         allow_trained_scans=args.allow_trained_scans,
         sensor_profile=args.sensor_profile,
+        frame=args.frame,
+        initialpose=args.initialpose,
     )
     map_path = given_or_recorded(args.map, ("clean_map",), "map", "mapkit localize BAG --map map_clean.yaml")
     out: Path = args.output if args.output is not None else default_output(args.bag)
@@ -80,10 +83,12 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         "--from, --until and --limit pick a part of the recording (--until 0.5 and --from 0.5 share no "
         "scan: a model trained on one part can be tried on the other). "
         "Writes one directory: poses.csv (one row per scan: pose, score, confident, ambiguous, runner-up, "
-        "covariance, reason), poses.tum (localized scans, for evo), initialpose.mcap (every localized "
-        "scan as geometry_msgs/PoseWithCovarianceStamped on /initialpose in the map frame, for nav2's "
-        "AMCL), calibration.json (reuse it with --calibration) and summary.json (counts, calibration, "
-        "timings, options).",
+        "covariance, reason), poses.tum (localized scans, for evo), initialpose.mcap (the confident "
+        "fixes, or every localized scan with --initialpose all, as geometry_msgs/PoseWithCovarianceStamped "
+        "on /initialpose, for nav2's AMCL), calibration.json (reuse it with --calibration) and summary.json (counts, calibration, "
+        "timings, options). Poses are in the frame of the map the robot uses: a map written by mapkit "
+        "clean records the source map it was cleaned from, and poses are written in that source map's "
+        "frame (--frame clean keeps the cleaned map's).",
         epilog=EXAMPLES,
         formatter_class=help_formatter(),
     )
@@ -107,6 +112,22 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         help="robot base frame in /tf_static; poses are of this frame (default %(default)s)",
     )
     add_window_options(g)
+    g3 = p.add_argument_group("output")
+    g3.add_argument(
+        "--frame",
+        choices=["auto", "source", "clean"],
+        default="auto",
+        help="the frame of every pose written: source (auto's choice): the map mapkit clean cleaned "
+        "the --map from, the one nav2 runs on (for a map that is not a cleaned one, its own); clean: "
+        "the cleaned map's (default %(default)s)",
+    )
+    g3.add_argument(
+        "--initialpose",
+        choices=["confident", "all"],
+        default="confident",
+        help="which fixes initialpose.mcap holds: the confident ones, or every localized scan (an "
+        "ambiguous one with a covariance that spans its hypotheses) (default %(default)s)",
+    )
     g2 = p.add_argument_group("localizing")
     g2.add_argument(
         "--method",

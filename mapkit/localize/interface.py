@@ -90,6 +90,27 @@ class Hypotheses:
         """``(N,)`` whether the scan got a pose at all."""
         return np.asarray(np.all(np.isfinite(self.poses[:, 0, :]), axis=1))
 
+    def in_frame(self, T_new_map: ArrayLike) -> Hypotheses:
+        """The same hypotheses in another frame: ``T_new_base = T_new_map * T_map_base`` for every
+        pose, covariances rotated with it (``A cov A^T``, ``A = diag(R(yaw), 1)``); scores and
+        decisions unchanged. ``T_new_map`` ``[x_m, y_m, yaw_rad]``."""
+        from dataclasses import replace
+
+        from mapkit.geometry import se2_compose
+
+        T = np.asarray(T_new_map, dtype=np.float64).reshape(3)
+        flat = self.poses.reshape(-1, 3)
+        ok = np.all(np.isfinite(flat), axis=1)
+        moved = np.full_like(flat, np.nan)
+        if ok.any():
+            moved[ok] = se2_compose(T, flat[ok])
+        cov = self.covariance
+        if cov is not None:
+            c, s = np.cos(T[2]), np.sin(T[2])
+            A = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            cov = np.asarray(A @ cov @ A.T, dtype=np.float64)
+        return replace(self, poses=moved.reshape(self.poses.shape), covariance=cov)
+
     def reason(self, i: int) -> str:
         """Why scan ``i`` was not localized (``""`` when it was)."""
         if self.reasons is not None:

@@ -143,6 +143,12 @@ def check_proposer_model(path: Path, method: str) -> dict[str, Any]:
     return doc
 
 
+#: ``--frame``: the frame of the output poses (:class:`LocalizeOptions`).
+FRAMES = ("auto", "source", "clean")
+#: ``--initialpose``: which fixes go to ``initialpose.mcap``.
+INITIALPOSE_CHOICES = ("confident", "all")
+
+
 @dataclass(frozen=True)
 class LocalizeOptions:
     """How :func:`localize_recording` reads and localizes.
@@ -172,6 +178,13 @@ class LocalizeOptions:
             ``real_scans``, ``mapkit train --real``) with a warning; without it they are refused.
         sensor_profile: a profile of ``mapkit fit-sensor``: the calibration scans get its
             effects instead of the hand-chosen ones (not with ``calibration``).
+        frame: the frame every output pose is in: ``"auto"`` (the source map's when the map
+            was written by ``mapkit clean``, which records ``T_clean_source``: the map the
+            robot's nav2 uses; else the map's own), ``"source"`` (the same, said), or
+            ``"clean"`` (the cleaned map's; refused for a map that is not a cleaned one).
+        initialpose: which fixes ``initialpose.mcap`` holds: ``"confident"`` (default: AMCL
+            must not lock onto a place the localizer is unsure of) or ``"all"`` (every
+            localized scan; an ambiguous one with a covariance that spans its hypotheses).
     """
 
     method: str = "correlative"
@@ -187,6 +200,8 @@ class LocalizeOptions:
     window: ScanWindow = field(default_factory=ScanWindow)
     allow_trained_scans: bool = False
     sensor_profile: Path | None = None
+    frame: str = "auto"
+    initialpose: str = "confident"
 
     def __post_init__(self) -> None:
         from mapkit.localize.setup import ALL_METHODS, MAP_ONLY_METHODS
@@ -211,6 +226,12 @@ class LocalizeOptions:
             raise UsageError(f"surface must be auto, centre or boundary, got {self.surface!r}")
         if not (isinstance(self.base_frame, str) and self.base_frame.strip("/ ")):
             raise UsageError("the base frame must be a non-empty name")
+        if self.frame not in FRAMES:
+            raise UsageError(f"--frame must be one of {', '.join(FRAMES)}, got {self.frame!r}")
+        if self.initialpose not in INITIALPOSE_CHOICES:
+            raise UsageError(
+                f"--initialpose must be one of {', '.join(INITIALPOSE_CHOICES)}, got {self.initialpose!r}"
+            )
         checks = (
             ("calibration_scans", 20, "the calibration needs at least 20 scans (--calibration-scans)"),
             ("threads", 1, "threads must be a whole number >= 1"),
@@ -484,6 +505,7 @@ def localize_recording(
         out, [bag_path, map_p] + ([Path(opts.calibration)] if opts.calibration else [])
     )
     m = load_map(map_p)
+    frame, T_out_map = output_frame(m, map_p, opts.frame)  # --frame clean on a raw map: refused here
     doc: dict[str, Any] | None = None
     if opts.model is not None:  # a model of another map proposes places of that map
         from mapkit.scans.synth import grid_sha256
@@ -513,6 +535,7 @@ def localize_recording(
     )
     say(f"scanner  {_describe_scanner(scanner)}")
     say(f"map      {map_p}: {m.grid.shape[1]} x {m.grid.shape[0]} cells of {m.resolution_m:g} m")
+    say(f"frame    {_describe_frame(frame, m, T_out_map)}")
     if n == 0:
         raise UsageError(f"{bag_path}: no scans on {scans.topic} to localize")
     trained_scans: dict[str, Any] | None = None
@@ -532,6 +555,8 @@ def localize_recording(
 
     hyp, loc_workers = prepared.localize(ranges, progress=progress)
     t_localize = time.perf_counter()
+    if T_out_map is not None:  # every pose written in the frame of the map the robot uses
+        hyp = hyp.in_frame(T_out_map)
 
     localized = hyp.localized()
     assert hyp.confident is not None and hyp.ambiguous is not None and hyp.covariance is not None
@@ -542,7 +567,10 @@ def localize_recording(
     loc_idx = np.flatnonzero(localized)
     loc_idx = loc_idx[np.argsort(stamps[loc_idx], kind="stable")]  # time order
     has_cov = np.isfinite(hyp.covariance[loc_idx]).all(axis=(1, 2))
-    pose_idx = loc_idx[has_cov]  # initialpose.mcap: the fixes with a covariance
+    pose_idx = loc_idx[has_cov]  # initialpose.mcap: the fixes with a covariance ...
+    if opts.initialpose == "confident":  # ... and, unless asked for all, confident
+        pose_idx = pose_idx[hyp.confident[pose_idx]]
+    pose_cov = initialpose_covariances(hyp, pose_idx, cal.rule.ambiguity_gap)
     files = (POSES_CSV, POSES_TUM, INITIALPOSE_MCAP, CALIBRATION_JSON, SUMMARY_JSON)
     summary: dict[str, Any] = {
         "format": _SUMMARY_FORMAT,
@@ -562,6 +590,8 @@ def localize_recording(
             "T_base_laser": scanner.T_base_laser.as_array().tolist(),
         },
         "method": opts.method,
+        "frame": frame,
+        "T_out_map": None if T_out_map is None else [float(v) for v in T_out_map],
         "model": None if opts.model is None else str(opts.model),
         "surface": surface,
         "simulated_recording": simulated,
@@ -575,6 +605,7 @@ def localize_recording(
             "ambiguous": int(hyp.ambiguous.sum()),
             "not_localized": int(n - localized.sum()),
             "no_covariance": int((~has_cov).sum()),
+            "initialposes": int(pose_idx.size),
             "not_localized_reasons": reasons,
         },
         "calibration": prepared.calibration_summary(),
@@ -587,7 +618,7 @@ def localize_recording(
         best = hyp.best()
         (tmp / POSES_TUM).write_text(tum_text(stamps[loc_idx], best[loc_idx]), encoding="utf-8")
         write_initial_poses(
-            tmp / INITIALPOSE_MCAP, stamps[pose_idx], best[pose_idx], hyp.covariance[pose_idx], frame_id="map"
+            tmp / INITIALPOSE_MCAP, stamps[pose_idx], best[pose_idx], pose_cov, frame_id="map"
         )
         cal.save(tmp / CALIBRATION_JSON)
         t_end = time.perf_counter()
@@ -603,6 +634,61 @@ def localize_recording(
         }
         (tmp / SUMMARY_JSON).write_text(json.dumps(json_safe(summary), indent=2) + "\n", encoding="utf-8")
     return LocalizeResult(out, files, summary, stamps, hyp, cal)
+
+
+def output_frame(m: OccupancyMap, map_path: Path, choice: str) -> tuple[str, NDArray[np.float64] | None]:
+    """``(frame, T_out_map)`` for ``--frame``: ``"source"`` with ``T_source_clean`` for a map of
+    ``mapkit clean`` (``None`` when the map is not a cleaned one: its frame is the source's),
+    ``"clean"`` with ``None``. Raises :class:`UsageError` for ``clean`` on a map that is not."""
+    from mapkit.geometry import se2_inverse
+    from mapkit.occupancy.clean import source_link
+
+    cleaned = "T_clean_source" in m.mapkit_meta
+    if choice == "clean":
+        if not cleaned:
+            raise UsageError(
+                f"--frame clean: {map_path} was not written by mapkit clean (no T_clean_source): "
+                "its own frame is the only one"
+            )
+        return "clean", None
+    if not cleaned:
+        return "source", None
+    T_clean_source, _ = source_link(m)
+    return "source", np.asarray(se2_inverse(T_clean_source.as_array()), dtype=np.float64)
+
+
+def _describe_frame(frame: str, m: OccupancyMap, T_out_map: NDArray[np.float64] | None) -> str:
+    from mapkit.occupancy.clean import source_link
+
+    if frame == "clean":
+        return "the cleaned map's (--frame clean): poses as the cleaned map draws them"
+    if T_out_map is None:
+        return "the map's own (not a cleaned map)"
+    _, source = source_link(m)
+    return (
+        f"the source map's ({source or 'its source'}; --frame clean for the cleaned map's): "
+        f"T_source_clean [{T_out_map[0]:.3f} m, {T_out_map[1]:.3f} m, {math.degrees(T_out_map[2]):.2f} deg]"
+    )
+
+
+def initialpose_covariances(
+    hyp: Hypotheses, idx: NDArray[np.intp], ambiguity_gap: float
+) -> NDArray[np.float64]:
+    """``(len(idx), 3, 3)`` covariances for ``initialpose.mcap``: the fix's own, and for an
+    ambiguous fix the spread of every hypothesis that scores within ``ambiguity_gap`` of the
+    best added to it (so AMCL spreads its particles over the places the scan cannot tell apart)."""
+    assert hyp.covariance is not None and hyp.ambiguous is not None
+    from mapkit.geometry import wrap_angle
+
+    out = np.array(hyp.covariance[idx], dtype=np.float64)
+    for row, i in enumerate(idx.tolist()):  # a few ambiguous fixes, K hypotheses each
+        if not hyp.ambiguous[i]:
+            continue
+        near = np.isfinite(hyp.scores[i]) & (hyp.scores[i] >= hyp.scores[i, 0] - ambiguity_gap)
+        d = hyp.poses[i, near] - hyp.poses[i, 0]
+        d[:, 2] = wrap_angle(d[:, 2])
+        out[row] += d.T @ d / max(int(near.sum()) - 1, 1)
+    return out
 
 
 def format_summary(summary: dict[str, Any], out_dir: Path | None = None) -> str:
