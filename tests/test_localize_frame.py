@@ -125,3 +125,45 @@ def test_an_ambiguous_fixs_initialpose_covariance_spans_its_hypotheses() -> None
     moved = hyp.in_frame(Pose2D(0.0, 0.0, math.pi / 2).as_array())
     np.testing.assert_allclose(moved.poses[0, 1], [-2.0, 5.0, math.pi / 2], atol=1e-12)
     assert moved.covariance is not None and np.all(np.isnan(moved.poses[0, 2]))
+
+
+@pytest.fixture(scope="module")
+def footprint_bag(world: dict[str, object]) -> Path:
+    """The drive again, its base frame named base_footprint (no base_link in its transforms)."""
+    from mapkit.recordings.laserscans import read_scans
+    from mapkit.recordings.writer import RecordingFrames, write_recording
+
+    mounted = ScannerModel.from_increment(
+        "t270m", -math.radians(135), math.radians(1.5), 181, 0.05, 12.0, T_base_laser=Pose2D(0.2, 0.0, 0.0)
+    )
+    src = load_map(Path(str(world["src"])))
+    sim = simulate(src, mounted, Path(str(world["dir"])) / "mounted.mcap", SimulateOptions(n_scans=6, seed=2),
+                   threads=1)  # fmt: skip
+    scans = read_scans(sim.path)
+    return write_recording(
+        Path(str(world["dir"])) / "footprint.mcap", stamp_ns=scans.stamp_ns, ranges_m=scans.ranges_m,
+        T_map_base=sim.trajectory.T_map_base, scanner=scans.scanner,
+        frames=RecordingFrames(base_frame="base_footprint"), ground_truth_map=src,
+    )  # fmt: skip
+
+
+def test_a_base_frame_asked_for_and_missing_is_refused_and_a_missing_default_is_said(
+    world: dict[str, object], footprint_bag: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    base = ["localize", str(footprint_bag), "--map", str(world["clean"]), "--calibration-scans", "40",
+            "--threads", "1"]  # fmt: skip
+    capsys.readouterr()
+    rc = main([*base, "-o", str(tmp_path / "bad"), "--base-frame", "base_link", "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "--base-frame base_link" in err[0] and "no transform" in err[0], err
+    assert not (tmp_path / "bad").exists()
+    # the default base_link is missing too: said plainly, and the laser is the base
+    assert main([*base, "-o", str(tmp_path / "laser")]) == 0
+    out = capsys.readouterr().out
+    assert "mount    no base_link -> laser transform in the recording: poses are of the laser frame" in out
+    summary = json.loads((tmp_path / "laser" / "summary.json").read_text())
+    assert summary["scanner"]["T_base_laser"] == [0.0, 0.0, 0.0]
+    # named, it is found: the mount is read and the poses are the base's
+    assert main([*base, "-o", str(tmp_path / "named"), "--base-frame", "base_footprint", "--quiet"]) == 0
+    summary = json.loads((tmp_path / "named" / "summary.json").read_text())
+    assert summary["scanner"]["T_base_laser"] == pytest.approx([0.2, 0.0, 0.0], abs=1e-6)

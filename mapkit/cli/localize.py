@@ -108,8 +108,8 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
     g.add_argument("--scan-topic", help="LaserScan topic (default: the only one)")
     g.add_argument(
         "--base-frame",
-        default="base_link",
-        help="robot base frame in /tf_static; poses are of this frame (default %(default)s)",
+        help="robot base frame in /tf_static; poses are of this frame (refused when the recording has "
+        "no transform from it to the laser; default: base_link where the recording has it, else the laser)",
     )
     add_window_options(g)
     g3 = p.add_argument_group("output")

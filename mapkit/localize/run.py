@@ -143,6 +143,8 @@ def check_proposer_model(path: Path, method: str) -> dict[str, Any]:
     return doc
 
 
+#: The robot base frame when ``--base-frame`` is not given (the laser when the recording lacks it).
+DEFAULT_BASE_FRAME = "base_link"
 #: ``--frame``: the frame of the output poses (:class:`LocalizeOptions`).
 FRAMES = ("auto", "source", "clean")
 #: ``--initialpose``: which fixes go to ``initialpose.mcap``.
@@ -160,7 +162,9 @@ class LocalizeOptions:
             ``"retrieval"`` (scans rendered from the map matched to the scan; the map alone).
         model: the full-pose model (``mapkit train`` on a ``--heading uniform`` dataset).
         scan_topic: the LaserScan topic (``None``: the bag's only one).
-        base_frame: the robot base frame; the laser mount is ``base_frame -> laser`` from
+        base_frame: the robot base frame (``None``: :data:`DEFAULT_BASE_FRAME` where the
+            recording has it, else the laser, said in one line; a frame given and missing is
+            refused); the laser mount is ``base_frame -> laser`` from
             ``/tf_static`` (identity when absent). Poses are of this frame.
         surface: the refinement's wall surface, ``auto`` (``boundary`` for a recording of
             ``mapkit simulate``, else ``centre``), ``centre`` or ``boundary``.
@@ -190,7 +194,7 @@ class LocalizeOptions:
     method: str = "correlative"
     model: Path | None = None
     scan_topic: str | None = None
-    base_frame: str = "base_link"
+    base_frame: str | None = None
     surface: str = "auto"
     calibration: Path | None = None
     calibration_scans: int = 400
@@ -224,7 +228,9 @@ class LocalizeOptions:
                 raise UsageError(f"--model {self.model}: no such file")
         if self.surface not in _SURFACES:
             raise UsageError(f"surface must be auto, centre or boundary, got {self.surface!r}")
-        if not (isinstance(self.base_frame, str) and self.base_frame.strip("/ ")):
+        if self.base_frame is not None and not (
+            isinstance(self.base_frame, str) and self.base_frame.strip("/ ")
+        ):
             raise UsageError("the base frame must be a non-empty name")
         if self.frame not in FRAMES:
             raise UsageError(f"--frame must be one of {', '.join(FRAMES)}, got {self.frame!r}")
@@ -521,7 +527,14 @@ def localize_recording(
 
         if Calibration.load(opts.calibration).map_sha256 != grid_sha256(m):
             raise MapkitError(f"{opts.calibration}: calibrated for another map (its grid checksum differs)")
-    scans = read_scans(bag_path, opts.scan_topic, base_frame=opts.base_frame, progress=progress)
+    base = opts.base_frame if opts.base_frame is not None else DEFAULT_BASE_FRAME
+    scans = read_scans(bag_path, opts.scan_topic, base_frame=base, progress=progress)
+    if scans.mount_from is None and opts.base_frame is not None:  # asked for, and not there
+        raise UsageError(
+            f"--base-frame {opts.base_frame}: {bag_path} has no transform {opts.base_frame} -> "
+            f"{scans.frame_id} (/tf_static or a constant /tf); give the robot's base frame, or leave "
+            "--base-frame out to take the laser as the base"
+        )
     n_total = len(scans)
     picked = opts.window.select(scans.stamp_ns)  # an empty window: one line, before any work
     n = int(picked.size)
@@ -534,6 +547,11 @@ def localize_recording(
         + opts.window.used(scans.stamp_ns, picked)
     )
     say(f"scanner  {_describe_scanner(scanner)}")
+    if scans.mount_from is None:
+        say(
+            f"mount    no {base} -> {scans.frame_id} transform in the recording: poses are of the laser "
+            f"frame {scans.frame_id} (--base-frame names the robot's base frame)"
+        )
     say(f"map      {map_p}: {m.grid.shape[1]} x {m.grid.shape[0]} cells of {m.resolution_m:g} m")
     say(f"frame    {_describe_frame(frame, m, T_out_map)}")
     if n == 0:

@@ -159,13 +159,18 @@ def scanner_from_bag(
 
 def _scanner_from_reader(
     reader: AnyReader, p: Path, chosen: str, base_frame: str, no_return: NoReturn | None
-) -> tuple[ScannerModel, FirstScan]:
-    """The scanner model of ``chosen`` (see :func:`scanner_from_bag`) and its first scan."""
+) -> tuple[ScannerModel, FirstScan, str | None]:
+    """The scanner model of ``chosen`` (see :func:`scanner_from_bag`), its first scan, and where
+    the mount came from (``"/tf_static"``, ``"constant /tf"``, ``"same frame"``; ``None``: no
+    ``base_frame -> laser`` transform, the mount is the identity)."""
     scan = first_scan(reader, p, chosen)
     mode = no_return if no_return is not None else _infer_no_return(reader, p, chosen)
     found = find_transform(reader, p, base_frame, scan.frame_id, tf_fallback=True)
     angle_min, increment = scan.angle_min_rad, scan.angle_increment_rad
     mount = Pose2D()
+    mount_from = None if found is None else found[1]
+    if base_frame.lstrip("/") == scan.frame_id.lstrip("/"):
+        mount_from = "same frame"
     if found is not None:
         m = found[0]
         if m[2, 2] < 0.0:  # upside down: turn the frame half a turn about its x axis
@@ -186,7 +191,7 @@ def _scanner_from_reader(
         )
     except UsageError as err:
         raise BagError(f"the first LaserScan on {chosen} in {p} does not describe a scanner: {err}") from None
-    return model, scan
+    return model, scan, mount_from
 
 
 # -- all the scans on a topic ------------------------------------------------------------------------
@@ -215,6 +220,10 @@ class Scans:
     ranges_m: NDArray[np.float32] = field(repr=False)
     """``(N, B)`` float32 metres, ``+inf`` = no return."""
     stamp_source: Literal["header", "log_time"] = "header"
+    mount_from: str | None = "same frame"
+    """Where ``scanner.T_base_laser`` came from: ``"/tf_static"``, ``"constant /tf"``, ``"same
+    frame"`` (the base frame is the laser's); ``None`` when the recording has no transform from
+    the base frame asked for to the laser (the mount is then the identity: the laser is the base)."""
 
     def __len__(self) -> int:
         return int(self.stamp_ns.shape[0])
@@ -272,7 +281,7 @@ def read_scans(
     p = Path(path).expanduser()
     with open_bag(p) as reader:
         chosen = pick_scan_topic(reader, p, topic)
-        model, first = _scanner_from_reader(reader, p, chosen, base_frame, no_return)
+        model, first, mount_from = _scanner_from_reader(reader, p, chosen, base_frame, no_return)
         conns = [c for c in reader.connections if c.topic == chosen and c.msgtype == LASERSCAN_TYPE]
         total = sum(int(c.msgcount) for c in conns) or None
         want = None
@@ -301,4 +310,4 @@ def read_scans(
     source: Literal["header", "log_time"] = "header"
     if stamp.size and not stamp.any():
         stamp, source = log.copy(), "log_time"
-    return Scans(chosen, first.frame_id, model, stamp, log, ranges, source)
+    return Scans(chosen, first.frame_id, model, stamp, log, ranges, source, mount_from)
