@@ -796,6 +796,74 @@ class ConfidenceStats:
         }
 
 
+#: chi-square quantiles (50 %, 95 %) for 2 (x, y) and 3 (x, y, yaw) degrees of freedom
+_CHI2 = {2: (1.3863, 5.9915), 3: (2.3660, 7.8147)}
+
+
+@dataclass(frozen=True)
+class CovarianceStats:
+    """Whether the covariances hold, as estimators are measured (NEES, Bar-Shalom): of the right
+    fixes (a pose success) with a covariance, the share whose error lies inside their own 50 %
+    and 95 % ellipse and the mean normalized estimation error squared against its chi-square
+    band, for ``x, y`` (2 dof) and ``x, y, yaw`` (3 dof); the wrong fixes are counted apart
+    (a covariance cannot cover another place)."""
+
+    right: int
+    wrong: int
+    inside_50: dict[int, float]
+    inside_95: dict[int, float]
+    mean_nees: dict[int, float]
+    confident_right: int
+    confident_inside_95: dict[int, float]
+
+    @staticmethod
+    def band(dof: int, n: int) -> tuple[float, float]:
+        """The 95 % band of the mean NEES of ``n`` consistent fixes: ``dof +- 1.96 sqrt(2 dof / n)``."""
+        half = 1.96 * math.sqrt(2.0 * dof / max(n, 1))
+        return dof - half, dof + half
+
+    @classmethod
+    def from_errors(
+        cls, err: FloatArray, cov: FloatArray, right: NDArray[np.bool_], wrong: NDArray[np.bool_],
+        confident: NDArray[np.bool_],
+    ) -> CovarianceStats | None:  # fmt: skip
+        """``err`` ``(N, 3)`` estimate minus truth (yaw wrapped), ``cov`` ``(N, 3, 3)``."""
+        ok = right & np.isfinite(cov).all(axis=(1, 2)) & np.isfinite(err).all(axis=1)
+        if not ok.any():
+            return None
+        nees: dict[int, FloatArray] = {}
+        for dof in (2, 3):
+            e, c = err[ok, :dof], cov[ok, :dof, :dof]
+            nees[dof] = np.einsum("ni,nij,nj->n", e, np.linalg.pinv(c), e)
+        conf = confident[ok]
+        return cls(
+            right=int(ok.sum()),
+            wrong=int(wrong.sum()),
+            inside_50={d: float(np.mean(v <= _CHI2[d][0])) for d, v in nees.items()},
+            inside_95={d: float(np.mean(v <= _CHI2[d][1])) for d, v in nees.items()},
+            mean_nees={d: float(np.mean(v)) for d, v in nees.items()},
+            confident_right=int(conf.sum()),
+            confident_inside_95={
+                d: float(np.mean(v[conf] <= _CHI2[d][1])) if conf.any() else math.nan for d, v in nees.items()
+            },
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"right_fixes": self.right, "wrong_fixes_apart": self.wrong,
+                               "confident_right_fixes": self.confident_right}  # fmt: skip
+        for dof, name in ((2, "xy"), (3, "xy_yaw")):
+            lo, hi = self.band(dof, self.right)
+            out[name] = {
+                "inside_50_percent_ellipse": self.inside_50[dof],
+                "inside_95_percent_ellipse": self.inside_95[dof],
+                "confident_inside_95_percent_ellipse": self.confident_inside_95[dof],
+                "mean_nees": self.mean_nees[dof],
+                "mean_nees_band_95": [lo, hi],
+                "mean_nees_in_band": bool(lo <= self.mean_nees[dof] <= hi),
+            }
+        return out
+
+
 @dataclass(frozen=True)
 class EvaluationSummary:
     """The summary numbers of one evaluation (``to_dict()`` is the metrics part of summary.json)."""
@@ -810,6 +878,7 @@ class EvaluationSummary:
     pose_success: PoseSuccess | None = None  # None when heading is not estimated
     mean_error_vector: ErrorVector | None = None
     confidence: ConfidenceStats | None = None  # None for a localizer that does not decide
+    covariance: CovarianceStats | None = None  # None without covariances or estimated heading
 
     @property
     def heading_estimated(self) -> bool:
@@ -833,6 +902,7 @@ class EvaluationSummary:
             "success_rate": success,
             "mean_error_vector_cm": None if vec is None else vec.to_dict(),
             "confidence": None if self.confidence is None else self.confidence.to_dict(),
+            "covariance": None if self.covariance is None else self.covariance.to_dict(),
             "latency": None if self.latency is None else self.latency.to_dict(),
         }
 
@@ -901,6 +971,13 @@ def summarize(results: ScanResults) -> EvaluationSummary:
             success_deg=POSE_SUCCESS[1] if results.heading_estimated else None,
         )
     loc = results.localized
+    cov_stats: CovarianceStats | None = None
+    if dec is not None and results.heading_estimated:
+        err = results.est_poses - results.gt_poses
+        err[:, 2] = np.angle(np.exp(1j * err[:, 2]))
+        cov_stats = CovarianceStats.from_errors(
+            err, dec.covariance, loc & correct, loc & ~correct, dec.confident & loc
+        )
     return EvaluationSummary(
         counts=ScanCounts(
             read=n,
@@ -919,4 +996,5 @@ def summarize(results: ScanResults) -> EvaluationSummary:
         pose_success=pose,
         mean_error_vector=mean_error_vector(results.gt_poses[loc], results.est_poses[loc]),
         confidence=confidence,
+        covariance=cov_stats,
     )

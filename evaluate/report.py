@@ -407,6 +407,15 @@ def format_summary(summary: EvaluationSummary, *, report_dir: Path | None = None
                 f"ground truth explains the scan worse than the estimate (score lower by > {GT_WORSE_BY:g})"
             )
         lines.append(text)
+    cs = summary.covariance
+    if cs is not None:
+        lo, hi = cs.band(2, cs.right)
+        lines.append(
+            f"covariance: of {cs.right} right fixes, {_pct(cs.inside_95[2])} inside their 95 % ellipse "
+            f"and {_pct(cs.inside_50[2])} inside 50 % (x, y; x, y, yaw: {_pct(cs.inside_95[3])}, "
+            f"{_pct(cs.inside_50[3])}), mean NEES {cs.mean_nees[2]:.2f} (band {lo:.2f}-{hi:.2f}); "
+            f"{cs.wrong} wrong fixes apart"
+        )
     vec = summary.mean_error_vector
     if vec is not None and vec.scans:
         lines.append(

@@ -70,6 +70,26 @@ def _rows(report: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+def test_covariance_stats_of_gaussian_errors_sit_in_their_bands() -> None:
+    from mapkit.evaluate.metrics import CovarianceStats
+
+    rng = np.random.default_rng(0)
+    n = 4000
+    cov = np.tile(np.diag([0.02**2, 0.01**2, 0.005**2]), (n, 1, 1))
+    err = rng.multivariate_normal(np.zeros(3), cov[0], size=n)
+    right = np.ones(n, dtype=bool)
+    right[:100] = False  # wrong fixes are counted apart
+    st = CovarianceStats.from_errors(err, cov, right, ~right, right)
+    assert st is not None and st.right == n - 100 and st.wrong == 100
+    for dof in (2, 3):
+        assert st.inside_95[dof] == pytest.approx(0.95, abs=0.015)
+        assert st.inside_50[dof] == pytest.approx(0.50, abs=0.03)
+        lo, hi = st.band(dof, st.right)
+        assert lo <= st.mean_nees[dof] <= hi
+    small = CovarianceStats.from_errors(err, cov / 4.0, right, ~right, right)  # too sure: caught
+    assert small is not None and small.inside_95[2] < 0.7 and not small.to_dict()["xy"]["mean_nees_in_band"]
+
+
 def test_simulated_recording_end_to_end(world: dict[str, Path]) -> None:
     out = world["root"] / "report"
     rep = evaluate_recording(world["bag"], world["model"], out, map_path=world["map"], progress=False)
@@ -426,6 +446,10 @@ def test_correlative_end_to_end(drive: dict[str, Path]) -> None:
     assert abs(doc["mean_error_vector_cm"]["x"]) < 2.0 and abs(doc["mean_error_vector_cm"]["y"]) < 2.0
     assert doc["latency"]["median_ms"] > 0 and doc["options"]["latency_scans"] == 40
     assert rep.summary.confidence is not None and rep.summary.pose_success is not None
+    # the covariances, measured as estimators are: noise-free scans of the map itself hold
+    cov = doc["covariance"]
+    assert cov["right_fixes"] + cov["wrong_fixes_apart"] == doc["scans"]["localized"]
+    assert cov["xy"]["inside_95_percent_ellipse"] >= 0.9 and len(cov["xy"]["mean_nees_band_95"]) == 2
     # errors.csv: every scan with its score, flags, runner-up and covariance
     rows = _rows(out)
     assert len(rows) == 40

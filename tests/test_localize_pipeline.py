@@ -170,3 +170,34 @@ def test_bad_input_is_refused() -> None:
     loc = MapLocalizer(m, SCANNER)
     with pytest.raises(UsageError, match="scans must be"):
         loc.localize(np.ones((2, 10)))
+
+
+def test_the_covariance_holds_for_scans_of_known_noise(apartment: MapLocalizer) -> None:
+    """Scans of one pose with 3 cm range noise, 60 draws: the refined poses' spread matches the
+    cluster-robust covariance of the refinement alone (map terms off: the scans are raycast
+    from the map itself), and the default ("map") model's 95 % ellipse holds every draw."""
+    from dataclasses import replace
+
+    from mapkit.scans.effects import SensorEffects
+
+    m = apartment.map
+    rng = np.random.default_rng(11)
+    pose = sample_poses(m, 1, rng, clearance_m=0.5, heading="uniform")
+    maker = ScanMaker(m, SCANNER, effects=SensorEffects(noise_sigma_m=0.03), threads=1)
+    scans = maker.scans_at(np.repeat(SCANNER.laser_poses(pose), 60, axis=0), rng, encode=False)
+    plain = MapLocalizer(m, SCANNER, options=replace(apartment.options, map_wall_sigma_cells=0.0,
+                                                     map_surface_sigma_cells=0.0))  # fmt: skip
+    for loc, check in ((plain, "spread"), (apartment, "ellipse")):
+        hyp = loc.localize(scans)
+        est = hyp.best()
+        assert hyp.covariance is not None and np.all(np.isfinite(hyp.covariance))
+        err = est - pose
+        err[:, 2] = wrap_angle(err[:, 2])
+        if check == "spread":
+            empirical = np.cov((est - est.mean(axis=0)).T)
+            predicted = hyp.covariance.mean(axis=0)
+            ratio = np.trace(empirical[:2, :2]) / np.trace(predicted[:2, :2])
+            assert 0.4 <= ratio <= 2.5, (ratio, empirical, predicted)
+        else:
+            nees = np.einsum("ni,nij,nj->n", err[:, :2], np.linalg.inv(hyp.covariance[:, :2, :2]), err[:, :2])
+            assert np.mean(nees <= 5.991) >= 0.95

@@ -233,3 +233,30 @@ def _sandwich_meat(f, inv_res, out_value, pts, poses, c, kernel):  # type: ignor
                 for b in range(3):
                     B[k, a, b] += p2 * j[a] * j[b]
     return B
+
+
+@njit(cache=True, nogil=True)
+def _cluster_sums(f, inv_res, out_value, pts, poses, c, kernel, cluster, n_clusters):  # type: ignore[no-untyped-def]  # pragma: no cover
+    """Per cluster of points and each of the K poses: ``S[k, m] = sum_{i in m} psi(r_i) J_i``
+    (``psi = w r``: what the residuals of the cluster push) and ``A[k, m] = sum_{i in m} w_i J_i``
+    (how a common shift of the cluster's residuals, its wall drawn off, pushes)."""
+    K = poses.shape[0]
+    S = np.zeros((K, n_clusters, 3))
+    A = np.zeros((K, n_clusters, 3))
+    for k in range(K):
+        cs = math.cos(poses[k, 2])
+        sn = math.sin(poses[k, 2])
+        for i in range(pts.shape[0]):
+            qx = cs * pts[i, 0] - sn * pts[i, 1]
+            qy = sn * pts[i, 0] + cs * pts[i, 1]
+            d, gx, gy = _sample(f, inv_res, out_value, poses[k, 0] + qx, poses[k, 1] + qy)
+            _, w = _rho_w(d, c, kernel)
+            j0, j1, j2 = gx, gy, -gx * qy + gy * qx
+            m = cluster[i]
+            S[k, m, 0] += w * d * j0
+            S[k, m, 1] += w * d * j1
+            S[k, m, 2] += w * d * j2
+            A[k, m, 0] += w * j0
+            A[k, m, 1] += w * j1
+            A[k, m, 2] += w * j2
+    return S, A

@@ -103,21 +103,37 @@ class LocalizerOptions:
         max_distance_m: clip of the distance field.
         beam_model: the scoring model.
         rule: the decision thresholds (replaced by a calibration).
-        covariance_floor_xy_m: standard deviation added to x and y of every covariance:
-            the map itself is wrong by about this much (1.3 cm measured on the Intel lab).
-        covariance_floor_yaw_rad: the same for the heading (0.3 deg).
+        covariance: the refinement's covariance model (:func:`mapkit.localize.refine.refine_lm`):
+            ``"map"`` (default): cluster-robust (the beams of each ``cluster_deg`` sector
+            share their error) plus the map's own error, each sector's wall drawn off by
+            ``map_wall_sigma_cells`` cells and every wall thicker or thinner together by
+            ``map_surface_sigma_cells``; ``"scaled"``: ``sigma^2 H^-1`` (independent beams:
+            millimetres, too sure on real scans), then the floors below.
+        map_wall_sigma_cells, map_surface_sigma_cells, cluster_deg: the ``"map"`` model's
+            terms, in cells of the map (1 and 1/2: a raster's wall is known to its cell)
+            and degrees.
+        covariance_floor_xy_m: standard deviation added to x and y of every covariance
+            (default 0: the ``"map"`` model needs none; 1.3 cm made the ``"scaled"`` model
+            match the Intel lab's median error).
+        covariance_floor_yaw_rad: the same for the heading.
     """
 
     surface: Surface = "centre"
     max_distance_m: float = 1.0
     beam_model: BeamModel = field(default_factory=BeamModel)
     rule: DecisionRule = field(default_factory=DecisionRule)
-    covariance_floor_xy_m: float = 0.013
-    covariance_floor_yaw_rad: float = math.radians(0.3)
+    covariance: str = "map"
+    map_wall_sigma_cells: float = 1.0
+    map_surface_sigma_cells: float = 0.5
+    cluster_deg: float = 16.0
+    covariance_floor_xy_m: float = 0.0
+    covariance_floor_yaw_rad: float = 0.0
 
     def __post_init__(self) -> None:
         if self.surface not in ("centre", "boundary"):
             raise UsageError(f"surface must be 'centre' or 'boundary', got {self.surface!r}")
+        if self.covariance not in ("map", "scaled"):
+            raise UsageError(f"covariance must be 'map' or 'scaled', got {self.covariance!r}")
 
 
 @dataclass(frozen=True)
@@ -386,7 +402,13 @@ class MapLocalizer:
         if cand.shape[0] == 0:
             empty = (np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3, 3)))
             return self._decide_refined(pts.shape[0], *empty), empty
-        ref = refine_lm(self.lm_field, pts, cand, min_points=1)
+        o, res = self.options, self.map.resolution_m
+        ref = refine_lm(
+            self.lm_field, pts, cand, min_points=1,
+            covariance_model="map" if o.covariance == "map" else "scaled",
+            cluster_deg=o.cluster_deg, map_wall_sigma_m=o.map_wall_sigma_cells * res,
+            map_surface_sigma_m=o.map_surface_sigma_cells * res,
+        )  # fmt: skip
         T_map_laser = ref.T_map_laser
         T_map_base = se2_compose(T_map_laser, self._T_laser_base)
         scores = self.scorer.score(ranges_m[None, :], T_map_base[None])[0]

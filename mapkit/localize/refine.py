@@ -60,7 +60,7 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 Surface = Literal["centre", "boundary"]
-CovarianceModel = Literal["scaled", "sandwich"]
+CovarianceModel = Literal["scaled", "sandwich", "map"]
 
 KERNELS: dict[str, int] = {"huber": 0, "cauchy": 1, "tukey": 2, "l2": 3}
 
@@ -95,9 +95,7 @@ def _check_points(points_laser: ArrayLike, min_points: int) -> FloatArray:
         raise ValueError(f"points_laser must be (N, 2), got {p.shape}")
     p = p[np.all(np.isfinite(p), axis=1)]
     if p.shape[0] < min_points:
-        raise ValueError(
-            f"scan has {p.shape[0]} valid points, at least {min_points} are needed to refine"
-        )
+        raise ValueError(f"scan has {p.shape[0]} valid points, at least {min_points} are needed to refine")
     return np.ascontiguousarray(p)
 
 
@@ -264,6 +262,9 @@ def refine_lm(
     free_space_weight: float = 1.0,
     covariance_model: CovarianceModel = "scaled",
     min_points: int = MIN_POINTS_DEFAULT,
+    cluster_deg: float = 16.0,
+    map_wall_sigma_m: float = 0.0,
+    map_surface_sigma_m: float = 0.0,
 ) -> RefineResult:
     """Register a scan to the distance field from each of K starts (robust LM, numba).
 
@@ -304,10 +305,18 @@ def refine_lm(
         None = one cell (measured best; 2 cells no longer helps); 0 disables.
     free_space_weight : float
         Weight of those residuals relative to the endpoint residuals.
-    covariance_model : {"scaled", "sandwich"}
+    covariance_model : {"scaled", "sandwich", "map"}
         ``"scaled"``: ``sigma^2 H^-1`` (above). ``"sandwich"``: the M-estimator
         (Huber-White) form ``H^-1 B H^-1 * n / (n - 3)``, ``B = sum_i (w_i r_i)^2 J_i^T J_i``,
-        which does not rely on ``sigma^2`` from down-weighted residuals.
+        which does not rely on ``sigma^2`` from down-weighted residuals. ``"map"``: the
+        sandwich with the points grouped in ``cluster_deg`` sectors of the scan (neighbouring
+        beams on one wall share their error: a cluster-robust meat ``sum_c s_c s_c^T``,
+        ``s_c = sum_{i in c} w_i r_i J_i``) plus what the map's own error adds: every
+        cluster's wall drawn off by ``map_wall_sigma_m`` (independent per cluster,
+        ``sigma_w^2 sum_c a_c a_c^T``, ``a_c = sum_{i in c} w_i J_i``) and all walls thicker or
+        thinner together by ``map_surface_sigma_m`` (``sigma_s^2 g g^T``, ``g = sum_c a_c``).
+    cluster_deg, map_wall_sigma_m, map_surface_sigma_m : float
+        The ``"map"`` model's sectors (degrees) and map error (metres).
     min_points : int
         Fewer valid points raise ``ValueError``.
 
@@ -338,11 +347,23 @@ def refine_lm(
             raise ValueError(f"unknown kernel {st.kernel!r}, use one of {sorted(KERNELS)}")
         f = lm_field._coarse_up if st.coarse else lm_field._fine_up
         cur, cost, inl, iters, H, s2 = _kernels._lm_batch(
-            f, inv_res, lm_field.max_distance_m, pts, pre, pre_ok, lm_field._interior_up,
+            f,
+            inv_res,
+            lm_field.max_distance_m,
+            pts,
+            pre,
+            pre_ok,
+            lm_field._interior_up,
             0.5 * lm_field.resolution_m,
-            fs_weight if st.free_space else 0.0, cur, float(st.scale_m),
-            KERNELS[st.kernel], int(st.max_iters), float(tol_xy_m), float(tol_yaw_rad),
-            float(inlier_m), float(lambda0),
+            fs_weight if st.free_space else 0.0,
+            cur,
+            float(st.scale_m),
+            KERNELS[st.kernel],
+            int(st.max_iters),
+            float(tol_xy_m),
+            float(tol_yaw_rad),
+            float(inlier_m),
+            float(lambda0),
         )
         total_iters += iters
     s2 = np.maximum(s2, 1e-12)
@@ -354,14 +375,35 @@ def refine_lm(
     elif covariance_model == "sandwich":
         last = stages[-1]
         f = lm_field._coarse_up if last.coarse else lm_field._fine_up
-        B = _kernels._sandwich_meat(f, inv_res, lm_field.max_distance_m, pts, cur,
-                           float(last.scale_m), KERNELS[last.kernel])
+        B = _kernels._sandwich_meat(
+            f, inv_res, lm_field.max_distance_m, pts, cur, float(last.scale_m), KERNELS[last.kernel]
+        )
         Hinv = _inverse_3x3_batch(H)
         n = pts.shape[0]
         cov = _rotate_covariances(Hinv @ B @ Hinv * (n / max(n - 3, 1)), yaw0)
         info = _inverse_3x3_batch(cov)
+    elif covariance_model == "map":
+        last = stages[-1]
+        f = lm_field._coarse_up if last.coarse else lm_field._fine_up
+        # clusters: the points of each cluster_deg sector of the scan (about one wall's share)
+        sector = np.floor((np.arctan2(pts[:, 1], pts[:, 0]) + math.pi) / math.radians(cluster_deg))
+        cluster = np.ascontiguousarray(np.unique(sector, return_inverse=True)[1], dtype=np.int64)
+        n_c = int(cluster.max()) + 1
+        S, A = _kernels._cluster_sums(f, inv_res, lm_field.max_distance_m, pts, cur, float(last.scale_m),
+                                      KERNELS[last.kernel], cluster, n_c)  # fmt: skip
+        g = A.sum(axis=1)
+        B = np.einsum("kci,kcj->kij", S, S) * (n_c / max(n_c - 3, 1))
+        B += map_wall_sigma_m**2 * np.einsum("kci,kcj->kij", A, A)
+        B += map_surface_sigma_m**2 * np.einsum("ki,kj->kij", g, g)
+        Hinv = _inverse_3x3_batch(H)
+        with np.errstate(invalid="ignore"):
+            cov = _rotate_covariances(Hinv @ B @ Hinv, yaw0)
+        info = _inverse_3x3_batch(cov)
+        bad = ~np.isfinite(cov).all(axis=(1, 2))  # a direction the scan cannot fix: inf variance,
+        cov[bad] = np.diag([np.inf, np.inf, np.inf])  # and the scaled information, finite and
+        info[bad] = _rotate_covariances(H[bad] / s2[bad, None, None], yaw0)  # singular, to bound it
     else:
-        raise ValueError(f"covariance_model must be 'scaled' or 'sandwich', got {covariance_model!r}")
+        raise ValueError(f"covariance_model must be 'scaled', 'sandwich' or 'map', got {covariance_model!r}")
     cur = cur.copy()
     cur[:, :2] -= lm_field._pad_m
     return RefineResult(
