@@ -215,27 +215,6 @@ def _lm_batch(f, inv_res, out_value, pts, pre, pre_ok, interior, fs_level, fs_we
 
 
 @njit(cache=True, nogil=True)
-def _sandwich_meat(f, inv_res, out_value, pts, poses, c, kernel):  # type: ignore[no-untyped-def]  # pragma: no cover
-    """``B = sum_i psi(r_i)^2 J_i^T J_i`` (``psi = w r``) at each of the K poses."""
-    K = poses.shape[0]
-    B = np.zeros((K, 3, 3))
-    for k in range(K):
-        cs = math.cos(poses[k, 2])
-        sn = math.sin(poses[k, 2])
-        for i in range(pts.shape[0]):
-            qx = cs * pts[i, 0] - sn * pts[i, 1]
-            qy = sn * pts[i, 0] + cs * pts[i, 1]
-            d, gx, gy = _sample(f, inv_res, out_value, poses[k, 0] + qx, poses[k, 1] + qy)
-            _, w = _rho_w(d, c, kernel)
-            p2 = (w * d) ** 2
-            j = (gx, gy, -gx * qy + gy * qx)
-            for a in range(3):
-                for b in range(3):
-                    B[k, a, b] += p2 * j[a] * j[b]
-    return B
-
-
-@njit(cache=True, nogil=True)
 def _cluster_sums(f, inv_res, out_value, pts, poses, c, kernel, cluster, n_clusters):  # type: ignore[no-untyped-def]  # pragma: no cover
     """Per cluster of points and each of the K poses: ``S[k, m] = sum_{i in m} psi(r_i) J_i``
     (``psi = w r``: what the residuals of the cluster push) and ``A[k, m] = sum_{i in m} w_i J_i``

@@ -375,9 +375,10 @@ def refine_lm(
     elif covariance_model == "sandwich":
         last = stages[-1]
         f = lm_field._coarse_up if last.coarse else lm_field._fine_up
-        B = _kernels._sandwich_meat(
-            f, inv_res, lm_field.max_distance_m, pts, cur, float(last.scale_m), KERNELS[last.kernel]
-        )
+        each = np.arange(pts.shape[0], dtype=np.int64)  # every point its own cluster
+        S, _ = _kernels._cluster_sums(f, inv_res, lm_field.max_distance_m, pts, cur, float(last.scale_m),
+                                      KERNELS[last.kernel], each, pts.shape[0])  # fmt: skip
+        B = np.einsum("kci,kcj->kij", S, S)
         Hinv = _inverse_3x3_batch(H)
         n = pts.shape[0]
         cov = _rotate_covariances(Hinv @ B @ Hinv * (n / max(n - 3, 1)), yaw0)
