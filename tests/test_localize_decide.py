@@ -48,3 +48,18 @@ def test_a_calibrated_rule_round_trips_and_bad_thresholds_are_refused() -> None:
         DecisionRule(confident_gap=1.5)
     with pytest.raises(UsageError, match="unknown keys"):
         DecisionRule.from_dict({"bogus": 1})
+
+
+def test_calibration_keeps_the_strictest_of_equally_good_threshold_pairs() -> None:
+    """Every pair of thresholds up to the lowest score of the good scans flags the same scans;
+    the calibration takes the strictest of them (issue 18: it took the loosest)."""
+    from mapkit.localize.calibrate import choose_thresholds
+
+    best = np.array([0.9, 0.91, 0.92, 0.93, 0.5, 0.55])
+    gap = np.array([0.3, 0.3, 0.3, 0.3, 0.01, 0.02])
+    correct = np.array([True, True, True, True, False, False])
+    s, g, reached = choose_thresholds(best, gap, correct, np.ones(6, dtype=bool), 0.99)
+    assert reached
+    flag = (best >= s) & (gap >= g)
+    assert flag.tolist() == [True] * 4 + [False] * 2
+    assert s > 0.85 and g > 0.2  # not a threshold that only just excludes the wrong ones

@@ -178,7 +178,8 @@ def choose_thresholds(
     eligible: NDArray[np.bool_],
     target_precision: float,
 ) -> tuple[float, float, bool]:
-    """``(score, gap, reached)``: the pair of thresholds with the largest coverage at the precision.
+    """``(score, gap, reached)``: the pair of thresholds with the largest coverage at the precision;
+    of pairs that flag as many scans, the strictest (the largest score threshold, then gap).
 
     Args:
         best: ``(N,)`` score of each scan's best pose (NaN: not localized).
@@ -200,7 +201,9 @@ def choose_thresholds(
             k = int(flag.sum())
             if k == 0:
                 continue
-            if correct[flag].mean() >= target_precision and (best_pick is None or k > best_pick[0]):
+            # >=: the loops ascend, so of two pairs that flag as many scans the later, stricter
+            # one (a larger score threshold, then a larger gap) is kept, as the docstring says
+            if correct[flag].mean() >= target_precision and (best_pick is None or k >= best_pick[0]):
                 best_pick = (k, float(s), float(g))
     if best_pick is None:
         return strictest[0], strictest[1], False
