@@ -63,14 +63,15 @@ echo "== 10. fit the sensor to the first half of that drive (no ground truth rea
 
 echo
 echo "== 11. the full-pose network: a dataset with every heading, a short training (${DEMO_FULL_MIN:=3} min) with the"
-echo "      fitted profile and the labelled first half, then the held-out second half with --method net and correlative"
+echo "      fitted profile and the labelled first half, then the held-out second half with --method net, correlative"
+echo "      and retrieval (the map rendered on a lattice, nothing trained)"
 "$mapkit" synth --map apartment.yaml --scanner-from apartment_robot.mcap --n 50000 --seed 0 --heading uniform \
     -o apartment_ds_uniform --force --quiet
 "$mapkit" train apartment_ds_uniform -o apartment_full.pt --time-budget-min "$DEMO_FULL_MIN" --fresh-poses \
     --sensor-profile apartment_sensor.yaml --real apartment_labelled --force --quiet
 "$mapkit" export apartment_full.pt -o apartment_full.onnx --force
-"$root/$VENV/bin/evaluate" apartment_robot.mcap --map apartment.yaml --model apartment_full.pt --method net,correlative \
-    --from 0.5 -o apartment_report_methods --force --quiet
+"$root/$VENV/bin/evaluate" apartment_robot.mcap --map apartment.yaml --model apartment_full.pt \
+    --method net,correlative,retrieval --from 0.5 -o apartment_report_methods --force --quiet
 
 intel="$root/../shared/data/intel"
 if [ -f "$intel/intel_map.yaml" ]; then
@@ -84,6 +85,6 @@ fi
 echo
 echo "demo done: everything is in $root/$out/; the evaluation reports are $root/$out/apartment_report/index.html"
 echo "(the network) and $root/$out/apartment_report_correlative/index.html (the map alone; intel_report/ for the real lab);"
-echo "apartment_report_methods/index.html compares the full-pose network with the correlative search on the"
+echo "apartment_report_methods/index.html compares the full-pose network with the correlative search and retrieval on the"
 echo "held-out half of the robot's drive; apartment_sensor.png shows the fitted sensor profile"
 echo "(also: *_before_after.png, apartment_ds/preview.png, apartment_model.curves.png, apartment_model.worst.png)"
