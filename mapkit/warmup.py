@@ -71,6 +71,9 @@ def _localizer() -> None:
     maker = ScanMaker(m, scanner, threads=1)
     scan = maker.scans_at(scanner.laser_poses(pose), np.random.default_rng(0), encode=False)
     MapLocalizer(m, scanner).localize(scan)
+    from mapkit.localize.retrieval import RetrievalProposer  # --method retrieval's kernels
+
+    RetrievalProposer(m, scanner).propose(np.zeros((0, 2)), None, scan[0].astype(np.float64))
 
 
 def _mapping() -> None:

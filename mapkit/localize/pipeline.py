@@ -43,7 +43,7 @@ from mapkit.errors import MapkitError, UsageError
 from mapkit.geometry import se2_compose, se2_inverse
 from mapkit.localize.decide import DecisionRule, decide
 from mapkit.localize.interface import Hypotheses
-from mapkit.localize.refine import LMField, Surface, prepare_lm, refine_lm
+from mapkit.localize.refine import DEFAULT_LM_STAGES, LMField, Surface, prepare_lm, refine_lm
 from mapkit.localize.score import BeamModel, ScanScorer, no_return_mask
 from mapkit.occupancy.occmap import OccupancyMap
 from mapkit.scans.scanner import ScannerModel
@@ -194,6 +194,12 @@ class CorrelativeProposer:
         if len(res.poses_xyyaw) == 0:
             return np.zeros((0, 3))
         return np.asarray(se2_compose(self.T_map_grid, res.poses_xyyaw), dtype=np.float64)
+
+
+def _sure(cov: NDArray[np.float64]) -> bool:
+    """A position unknown by more than :data:`DEGENERATE_STD_M` along some direction is not a fix
+    to hand on."""
+    return bool(np.isfinite(cov).all() and np.sqrt(np.linalg.eigvalsh(cov[:2, :2]).max()) <= DEGENERATE_STD_M)
 
 
 def _covariance_of_base(
@@ -392,7 +398,30 @@ class MapLocalizer:
                 second = self._refine_score_decide(ranges_m, pts, more)[1]
                 both = (np.concatenate(pair) for pair in zip(first, second, strict=True))
                 fix = self._decide_refined(pts.shape[0], *both, rule=self.fallback_rule)
-        return fix
+        return self._with_covariance(fix, pts)
+
+    def _with_covariance(self, fix: ScanFix, pts: NDArray[np.float64]) -> ScanFix:
+        """The best pose's covariance by ``options.covariance`` (``"map"``: computed here, for
+        that pose alone, at its refined optimum; a degenerate direction bounded as in
+        :meth:`_bounded`), and ``confident`` dropped where it is wider than
+        :data:`DEGENERATE_STD_M` in some direction."""
+        from dataclasses import replace
+
+        o = self.options
+        if not fix.localized or o.covariance != "map":
+            return fix
+        res = self.map.resolution_m
+        T_map_laser = se2_compose(fix.poses[0], self._scanner.T_base_laser.as_array())[None]
+        last = DEFAULT_LM_STAGES[-1]
+        ref = refine_lm(
+            self.lm_field, pts, T_map_laser, stages=(replace(last, max_iters=1),), min_points=1,
+            covariance_model="map", cluster_deg=o.cluster_deg, map_wall_sigma_m=o.map_wall_sigma_cells * res,
+            map_surface_sigma_m=o.map_surface_sigma_cells * res,
+        )  # fmt: skip
+        cov_laser = self._bounded(ref.information, ref.covariance)[0]
+        cov = _covariance_of_base(cov_laser, T_map_laser[0], fix.poses[0]) + self._cov_floor
+        sure = fix.confident and _sure(cov)
+        return replace(fix, covariance=cov, confident=sure)
 
     def _refine_score_decide(
         self, ranges_m: NDArray[np.float64], pts: NDArray[np.float64], cand: NDArray[np.float64]
@@ -402,13 +431,7 @@ class MapLocalizer:
         if cand.shape[0] == 0:
             empty = (np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3, 3)))
             return self._decide_refined(pts.shape[0], *empty), empty
-        o, res = self.options, self.map.resolution_m
-        ref = refine_lm(
-            self.lm_field, pts, cand, min_points=1,
-            covariance_model="map" if o.covariance == "map" else "scaled",
-            cluster_deg=o.cluster_deg, map_wall_sigma_m=o.map_wall_sigma_cells * res,
-            map_surface_sigma_m=o.map_surface_sigma_cells * res,
-        )  # fmt: skip
+        ref = refine_lm(self.lm_field, pts, cand, min_points=1)  # covariance: the best's, in fix()
         T_map_laser = ref.T_map_laser
         T_map_base = se2_compose(T_map_laser, self._T_laser_base)
         scores = self.scorer.score(ranges_m[None, :], T_map_base[None])[0]
@@ -446,10 +469,7 @@ class MapLocalizer:
         if d.localized:
             b = int(order[0])
             cov = _covariance_of_base(cov_laser[b], T_map_laser[b], T_map_base[b]) + self._cov_floor
-        # a position unknown by more than this along some direction is not a fix to hand on
-        sure = d.confident and bool(
-            np.isfinite(cov).all() and np.sqrt(np.linalg.eigvalsh(cov[:2, :2]).max()) <= DEGENERATE_STD_M
-        )
+        sure = d.confident and _sure(cov)
         return ScanFix(T_map_base[order], scores[order], cov, d.localized, d.reason, d.ambiguous, sure)
 
     def localize_fixes(

@@ -311,11 +311,13 @@ class RetrievalIndex:
         self, q: NDArray[np.float32], nn: NDArray[np.int64], qb: NDArray[np.float32] | None
     ) -> NDArray[np.float64]:
         """Shortlist indices -> ``(K, 3)`` distinct proposals by the truncated distance."""
+        from mapkit.localize import _retrieval_numba as kernels
+
         p = self.params
         if p.rerank == "beams" and qb is not None:
-            ref = self._ring_log[(nn % self.positions)[:, None], self._beam_at[nn // self.positions]]
-            e = np.minimum((ref - qb) ** 2, np.float32(p.tau**2))
-            d = np.where(np.isnan(qb), np.float32(0), e).sum(axis=1)
+            d = kernels.rerank_costs(self._ring_log, self._beam_at, np.ascontiguousarray(nn, dtype=np.int64),
+                                     self.positions, np.ascontiguousarray(qb, dtype=np.float32),
+                                     np.float32(p.tau**2))  # fmt: skip
         else:
             d = np.minimum((self.descriptors[nn] - q) ** 2, np.float32(p.tau**2)).sum(axis=1)
         cand = self.poses[nn[np.argsort(d, kind="stable")]]
@@ -325,21 +327,10 @@ class RetrievalIndex:
 def distinct_places(poses: NDArray[np.float64], k: int, xy_m: float, yaw_rad: float) -> NDArray[np.float64]:
     """Greedy non-maximum suppression: ``(M, 3)`` poses best first -> at most ``k`` of them, each
     ``xy_m`` away from or turned ``yaw_rad`` from every earlier one."""
-    x, y, yaw = (np.ascontiguousarray(poses[:, j]) for j in range(3))
-    alive = np.ones(poses.shape[0], dtype=bool)
-    keep: list[int] = []
-    r2 = xy_m * xy_m
-    while len(keep) < k:
-        left = np.flatnonzero(alive)
-        if left.size == 0:
-            break
-        i = int(left[0])
-        keep.append(i)
-        sub = left[1:]
-        dyaw = np.abs((yaw[sub] - yaw[i] + math.pi) % (2 * math.pi) - math.pi)
-        same = ((x[sub] - x[i]) ** 2 + (y[sub] - y[i]) ** 2 < r2) & (dyaw < yaw_rad)
-        alive[i] = False
-        alive[sub[same]] = False
+    from mapkit.localize import _retrieval_numba as kernels
+
+    x, y, yaw = (np.ascontiguousarray(poses[:, j], dtype=np.float64) for j in range(3))
+    keep = kernels.distinct(x, y, yaw, int(k), float(xy_m) ** 2, float(yaw_rad))
     return np.asarray(poses[keep], dtype=np.float64).reshape(-1, 3)
 
 
