@@ -51,6 +51,7 @@ if TYPE_CHECKING:
 __all__ = [
     "WORST_FRACTION",
     "binned_mean",
+    "covariance_png",
     "error_cdf_png",
     "error_heatmap_png",
     "error_over_time_png",
@@ -551,6 +552,54 @@ def precision_coverage_png(
     fig.suptitle(
         f"Confidence{_title_suffix(name)}: {conf.confident} of {conf.evaluated} scans confident, "
         f"{conf.ambiguous} ambiguous",
+        fontsize=11,
+    )
+    return png_bytes(fig)
+
+
+def covariance_png(results: ScanResults, summary: EvaluationSummary, *, name: str | None = None) -> bytes:
+    """PNG: whether the covariances hold. For the right fixes, the share whose normalized
+    estimation error squared (NEES) is at most ``x`` against ``x``, beside the chi-square CDF a
+    consistent covariance follows, for x, y (left) and x, y, yaw (right); the 50 % and 95 %
+    ellipses marked. Needs ``summary.covariance``."""
+    from matplotlib.figure import Figure
+
+    from mapkit.evaluate.metrics import _CHI2, chi2_cdf, nees_by_dof, right_fix_errors
+
+    cs = summary.covariance
+    got = right_fix_errors(results)
+    if cs is None or got is None:
+        raise ValueError("covariance_png needs the covariances of a localizer that decides")
+    nees = nees_by_dof(*got)
+    fig = Figure(figsize=(12.0, 4.6), layout="constrained")
+    for ax, dof, what in zip(fig.subplots(1, 2), (2, 3), ("x, y", "x, y, yaw"), strict=True):
+        v = np.sort(nees[dof])
+        share = np.arange(1, v.size + 1) / v.size
+        lo, hi = max(1e-3, float(v.min()) * 0.8), max(float(v.max()) * 1.2, 30.0)
+        xs = np.geomspace(lo, hi, 400)
+        ax.step(v, 100 * share, where="post", color=_GT_COLOR, lw=1.8, label=f"{v.size} right fixes")
+        ax.plot(xs, 100 * chi2_cdf(xs, dof), color="#555555", lw=1.2, ls="--", label=f"chi-square, {dof} dof")
+        for q, pct, inside in (
+            (_CHI2[dof][0], 50, cs.inside_50[dof]),
+            (_CHI2[dof][1], 95, cs.inside_95[dof]),
+        ):
+            ax.axvline(q, color="#d62728", lw=0.8, ls=":")
+            ax.plot([q], [100 * inside], marker="o", color="#d62728", ls="")
+            ax.annotate(f"{100 * inside:.1f} % inside the {pct} % ellipse", (q, 100 * inside),
+                        textcoords="offset points", xytext=(6, -12), fontsize=8)  # fmt: skip
+        ax.set_xscale("log")
+        ax.set_xlim(lo, hi)
+        ax.set_ylim(0, 101)
+        ax.set_xlabel(f"NEES ({what}): error^T covariance^-1 error")
+        ax.set_ylabel("right fixes with NEES at most x (%)")
+        ax.grid(True, alpha=0.25)
+        ax.legend(loc="upper left", fontsize=8)
+        band = cs.band(dof, cs.right)
+        ax.set_title(f"{what}: mean NEES {cs.mean_nees[dof]:.2f} (consistent: {band[0]:.2f}-{band[1]:.2f})",
+                     fontsize=10)  # fmt: skip
+    fig.suptitle(
+        f"Covariance{_title_suffix(name)}: right of the curve is too sure, left too wide "
+        f"({cs.wrong} wrong fixes counted apart)",
         fontsize=11,
     )
     return png_bytes(fig)

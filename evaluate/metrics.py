@@ -58,6 +58,7 @@ __all__ = [
     "POSITION_SUCCESS_M",
     "CalibrationFigures",
     "ConfidenceStats",
+    "CovarianceStats",
     "ErrorStats",
     "ErrorVector",
     "EvaluationSummary",
@@ -69,12 +70,15 @@ __all__ = [
     "ScanCounts",
     "ScanResults",
     "SuccessRate",
+    "chi2_cdf",
     "heading_errors_deg",
     "latency_stats",
     "mean_error_vector",
+    "nees_by_dof",
     "pose_success_mask",
     "position_errors_m",
     "precision_coverage_curve",
+    "right_fix_errors",
     "success_rates",
     "summarize",
 ]
@@ -800,6 +804,40 @@ class ConfidenceStats:
 _CHI2 = {2: (1.3863, 5.9915), 3: (2.3660, 7.8147)}
 
 
+def nees_by_dof(err: FloatArray, cov: FloatArray) -> dict[int, FloatArray]:
+    """``{2: (N,), 3: (N,)}`` normalized estimation errors squared ``e^T C^-1 e`` of errors
+    ``(N, 3)`` (yaw wrapped) under covariances ``(N, 3, 3)``: x, y and x, y, yaw."""
+    out: dict[int, FloatArray] = {}
+    for dof in (2, 3):
+        e, c = err[:, :dof], cov[:, :dof, :dof]
+        out[dof] = np.asarray(np.einsum("ni,nij,nj->n", e, np.linalg.pinv(c), e), dtype=np.float64)
+    return out
+
+
+def chi2_cdf(x: FloatArray, dof: int) -> FloatArray:
+    """The chi-square CDF for 2 or 3 degrees of freedom (closed forms)."""
+    x = np.maximum(np.asarray(x, dtype=np.float64), 0.0)
+    if dof == 2:
+        return np.asarray(1.0 - np.exp(-x / 2.0))
+    if dof == 3:
+        erf = np.vectorize(math.erf)
+        return np.asarray(erf(np.sqrt(x / 2.0)) - np.sqrt(2.0 * x / math.pi) * np.exp(-x / 2.0))
+    raise ValueError(f"chi2_cdf: 2 or 3 degrees of freedom, got {dof}")
+
+
+def right_fix_errors(results: ScanResults) -> tuple[FloatArray, FloatArray] | None:
+    """``(errors (M, 3), covariances (M, 3, 3))`` of the right fixes (a pose success) that have a
+    covariance, yaw wrapped; ``None`` when the localizer gives no covariance or heading."""
+    dec = results.decisions
+    if dec is None or not results.heading_estimated:
+        return None
+    err = results.est_poses - results.gt_poses
+    err[:, 2] = np.angle(np.exp(1j * err[:, 2]))
+    ok = results.localized & results.pose_success
+    ok &= np.isfinite(dec.covariance).all(axis=(1, 2)) & np.isfinite(err).all(axis=1)
+    return err[ok], dec.covariance[ok]
+
+
 @dataclass(frozen=True)
 class CovarianceStats:
     """Whether the covariances hold, as estimators are measured (NEES, Bar-Shalom): of the right
@@ -831,10 +869,7 @@ class CovarianceStats:
         ok = right & np.isfinite(cov).all(axis=(1, 2)) & np.isfinite(err).all(axis=1)
         if not ok.any():
             return None
-        nees: dict[int, FloatArray] = {}
-        for dof in (2, 3):
-            e, c = err[ok, :dof], cov[ok, :dof, :dof]
-            nees[dof] = np.einsum("ni,nij,nj->n", e, np.linalg.pinv(c), e)
+        nees = nees_by_dof(err[ok], cov[ok])
         conf = confident[ok]
         return cls(
             right=int(ok.sum()),

@@ -48,6 +48,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from mapkit.errors import UsageError
 from mapkit.evaluate.figures import (
+    covariance_png,
     error_cdf_png,
     error_heatmap_png,
     error_over_time_png,
@@ -471,6 +472,14 @@ PICTURES: tuple[tuple[str, str, str], ...] = (
         "same colour bands as the first picture. A cell with few scans can be dominated by one bad one.",
     ),
     (
+        "covariance.png",
+        "Does the covariance hold?",
+        "For the right fixes, the share whose normalized estimation error squared (error against its own "
+        "covariance) is at most a value, beside the chi-square curve a consistent covariance follows: a "
+        "curve to the right is too sure (nav2's AMCL would start its particles too tight), to the left too "
+        "wide. The dots: the share inside the fix's own 50 % and 95 % ellipses.",
+    ),
+    (
         "precision_coverage.png",
         "Precision against coverage",
         "Flagging every localized scan whose best score is at least a threshold, as the threshold moves "
@@ -759,6 +768,11 @@ def write_report(
     if results.decisions is not None:
         pictures += [
             ("precision_coverage.png", lambda: precision_coverage_png(results, summary, name=name)),
+            *(
+                [("covariance.png", lambda: covariance_png(results, summary, name=name))]
+                if summary.covariance is not None
+                else []
+            ),
             (
                 "worst_hypotheses.png",
                 lambda: worst_hypotheses_png(

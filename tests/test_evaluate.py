@@ -428,9 +428,10 @@ def test_correlative_end_to_end(drive: dict[str, Path]) -> None:
         "errors.csv",
         "index.html",
         "precision_coverage.png",
+        "covariance.png",
         "worst_hypotheses.png",
     } <= files
-    assert len([f for f in files if f.endswith(".png")]) == 7
+    assert len([f for f in files if f.endswith(".png")]) == 8
     doc = json.loads((out / "summary.json").read_text())
     assert doc["options"]["method_resolved"] == "correlative"
     assert doc["options"]["heading_resolved"] == "model" and doc["heading_estimated"]

@@ -39,7 +39,7 @@ N = 40
 T0_NS = 1_700_000_000_123_456_789
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 #: The pictures of a localizer that does not decide (the network); one that does adds the rest.
-DECIDED_ONLY = ("precision_coverage.png", "worst_hypotheses.png")
+DECIDED_ONLY = ("precision_coverage.png", "covariance.png", "worst_hypotheses.png")
 NET_PICTURES = tuple(f for f, _, _ in PICTURES if f not in DECIDED_ONLY)
 
 
