@@ -241,6 +241,11 @@ def _proposal_recall(model: Path, bag: Path, errors_csv: Path) -> dict[str, floa
     return {f"K={k}": v for k, v in rec.items()}
 
 
+def _model_for(method: str, model: Any) -> Any:
+    """The model for the methods that take one (the map-only methods refuse one)."""
+    return model if method in ("net", "hybrid") else None
+
+
 def _latency(loc: Any, ranges: np.ndarray, idx: np.ndarray) -> dict[str, float]:
     loc.localize(ranges[:2])
     lat = []
@@ -292,8 +297,9 @@ def network(tmp: Path, threads: int, models: dict[str, Path]) -> dict[str, Any]:
         r = scans.ranges_m.astype(np.float64)
         idx = np.linspace(0, len(r) - 1, 200).astype(int)
         m = load_map(cleaned)
-        lat = {meth: _latency(build_localizer(m, scans.scanner, method=meth, model=model), r, idx)
-               for meth in ("correlative", "net")}  # fmt: skip
+        locs = {meth: build_localizer(m, scans.scanner, method=meth, model=_model_for(meth, model))
+                for meth in ("correlative", "net")}  # fmt: skip
+        lat = {meth: _latency(loc, r, idx) for meth, loc in locs.items()}
         lat["net_speedup_median"] = lat["correlative"]["median_ms"] / lat["net"]["median_ms"]
         entry["latency_one_scan_one_thread"] = lat
         res[name] = entry

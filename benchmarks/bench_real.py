@@ -197,6 +197,11 @@ def _model_path(job: tuple[str, dict[str, Path], str, int]) -> Path:
     return inputs["dir"] / f"{row}_s{seed}.pt"
 
 
+def _model_for(method: str, model: Any) -> Any:
+    """The model for the methods that take one (the map-only methods refuse one)."""
+    return model if method in ("net", "hybrid") else None
+
+
 def _latency(loc: Any, ranges: np.ndarray) -> dict[str, float]:
     loc.localize(ranges[:2])
     lat = []
@@ -271,7 +276,7 @@ def evaluate_model(name: str, inputs: dict[str, Path], row: str, seed: int) -> d
     r = scans.ranges_m[pick].astype(np.float64)
     m = load_map(inputs["clean"])
     lat = {
-        meth: _latency(build_localizer(m, scans.scanner, method=meth, model=model), r)
+        meth: _latency(build_localizer(m, scans.scanner, method=meth, model=_model_for(meth, model)), r)
         for meth in ("correlative", "net")
     }
     lat["net_speedup_median"] = lat["correlative"]["median_ms"] / lat["net"]["median_ms"]
