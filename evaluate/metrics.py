@@ -75,6 +75,7 @@ __all__ = [
     "latency_stats",
     "mean_error_vector",
     "nees_by_dof",
+    "pose_errors",
     "pose_success_mask",
     "position_errors_m",
     "precision_coverage_curve",
@@ -825,14 +826,20 @@ def chi2_cdf(x: FloatArray, dof: int) -> FloatArray:
     raise ValueError(f"chi2_cdf: 2 or 3 degrees of freedom, got {dof}")
 
 
+def pose_errors(results: ScanResults) -> FloatArray:
+    """``(N, 3)`` estimate minus ground truth, yaw wrapped (NaN where either is missing)."""
+    err = results.est_poses - results.gt_poses
+    err[:, 2] = wrap_angle(err[:, 2])
+    return np.asarray(err, dtype=np.float64)
+
+
 def right_fix_errors(results: ScanResults) -> tuple[FloatArray, FloatArray] | None:
     """``(errors (M, 3), covariances (M, 3, 3))`` of the right fixes (a pose success) that have a
     covariance, yaw wrapped; ``None`` when the localizer gives no covariance or heading."""
     dec = results.decisions
     if dec is None or not results.heading_estimated:
         return None
-    err = results.est_poses - results.gt_poses
-    err[:, 2] = np.angle(np.exp(1j * err[:, 2]))
+    err = pose_errors(results)
     ok = results.localized & results.pose_success
     ok &= np.isfinite(dec.covariance).all(axis=(1, 2)) & np.isfinite(err).all(axis=1)
     return err[ok], dec.covariance[ok]
@@ -1008,10 +1015,8 @@ def summarize(results: ScanResults) -> EvaluationSummary:
     loc = results.localized
     cov_stats: CovarianceStats | None = None
     if dec is not None and results.heading_estimated:
-        err = results.est_poses - results.gt_poses
-        err[:, 2] = np.angle(np.exp(1j * err[:, 2]))
         cov_stats = CovarianceStats.from_errors(
-            err, dec.covariance, loc & correct, loc & ~correct, dec.confident & loc
+            pose_errors(results), dec.covariance, loc & correct, loc & ~correct, dec.confident & loc
         )
     return EvaluationSummary(
         counts=ScanCounts(

@@ -162,6 +162,13 @@ def _sector_index(beams: int, sectors: int) -> NDArray[np.intp]:
     return idx
 
 
+def _returns(r: NDArray[np.float32], scanner: ScannerModel, range_cap_m: float) -> NDArray[np.float32]:
+    """``(N, B)`` ranges clipped to ``[MIN_RANGE_M, range_cap_m]``, NaN where no return."""
+    with np.errstate(invalid="ignore"):
+        ok = ~no_return_mask(r, scanner) & (r > 0)
+    return np.where(ok, np.clip(r, MIN_RANGE_M, range_cap_m), np.nan).astype(np.float32)
+
+
 def describe(
     ranges_m: NDArray[np.floating[Any]],
     scanner: ScannerModel,
@@ -176,9 +183,7 @@ def describe(
     r = np.asarray(ranges_m, dtype=np.float32)
     if r.ndim != 2 or r.shape[1] != scanner.beam_count:
         raise UsageError(f"scans must be (N, {scanner.beam_count}) ranges, got {r.shape}")
-    with np.errstate(invalid="ignore"):
-        ok = ~no_return_mask(r, scanner) & (r > 0)
-    v = np.where(ok, np.clip(r, MIN_RANGE_M, range_cap_m), np.nan).astype(np.float32)
+    v = _returns(r, scanner, range_cap_m)
     v = np.concatenate([v, np.full((r.shape[0], 1), np.nan, np.float32)], axis=1)
     grouped = np.sort(v[:, _sector_index(scanner.beam_count, sectors)], axis=2)  # (N, sectors, S), NaN last
     count = (~np.isnan(grouped)).sum(axis=2, keepdims=True)
@@ -196,10 +201,7 @@ def beam_logs(
 ) -> NDArray[np.float32]:
     """Scans ``(N, B)`` -> ``(N, B)`` float32 log ranges clipped as :func:`describe` does; NaN
     where a beam has no return (it is left out of the beam re-ranking)."""
-    r = np.asarray(ranges_m, dtype=np.float32)
-    with np.errstate(invalid="ignore"):
-        ok = ~no_return_mask(r, scanner) & (r > 0)
-    return np.where(ok, np.log(np.clip(r, MIN_RANGE_M, range_cap_m)), np.nan).astype(np.float32)
+    return np.log(_returns(np.asarray(ranges_m, dtype=np.float32), scanner, range_cap_m))
 
 
 class RetrievalIndex:
