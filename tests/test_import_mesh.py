@@ -261,12 +261,82 @@ def test_seeds_choose_the_free_regions() -> None:
         slice_mesh(mesh, 0.3, RES, seeds_xy=[(0.1, 2.0)])
     with pytest.raises(UsageError, match="outside the sliced extent"):
         slice_mesh(mesh, 0.3, RES, seeds_xy=[(50.0, 2.0)])
-    # an open door to the outside: nothing is enclosed; a seed floods inside and out
+    # an open door to the outside, read by the walls alone (no floor): nothing is enclosed, and
+    # a seed floods inside and out
     leaky = _mesh(o3d, [(0, 0, 2.5, 0.2), (3.5, 0, 6, 0.2), *OUTER[1:], PILLAR])
     with pytest.raises(UsageError, match=r"encloses no region.*--seed"):
-        slice_mesh(leaky, 0.3, RES)
-    seeded = slice_mesh(leaky, 0.3, RES, seeds_xy=[LEFT_ROOM_XY]).map
+        slice_mesh(leaky, 0.3, RES, floor_band_m=0.0)
+    seeded = slice_mesh(leaky, 0.3, RES, seeds_xy=[LEFT_ROOM_XY], floor_band_m=0.0).map
     assert _value(seeded, RIGHT_ROOM_XY) == FREE and _value(seeded, (3.0, -0.3)) == FREE
+    # with its floor slab, the same seed keeps the inside only
+    floored = slice_mesh(leaky, 0.3, RES, seeds_xy=[LEFT_ROOM_XY]).map
+    assert _value(floored, RIGHT_ROOM_XY) == FREE and _value(floored, (3.0, -0.3)) == UNKNOWN
+
+
+# A 6 x 4 m room (outer faces), walls 0.2 m thick, a 1 m gap in the south wall at x 2.5 .. 3.5,
+# and a floor under the inside and the walls only (what an architect's model has).
+DOOR_ROOM: list[Rect] = [(0, 0, 2.5, 0.2), (3.5, 0, 6, 0.2), (0, 3.8, 6, 4), (0, 0, 0.2, 4), (5.8, 0, 6, 4)]
+DOOR_ROOM_INSIDE_M2 = 5.6 * 3.6
+
+
+def _open_door_room(o3d: Any, *, floor: bool = True) -> Any:
+    mesh = o3d.geometry.TriangleMesh()
+    for r in DOOR_ROOM:
+        mesh += _box(o3d, r)
+    if floor:
+        mesh += _box(o3d, (0.0, 0.0, 6.0, 4.0), -0.1, 0.0)
+    return mesh
+
+
+@pytest.mark.parametrize("seeds", [(), ((3.0, 2.0),)])
+def test_a_room_with_an_open_door_takes_its_free_space_from_the_floor(
+    seeds: tuple[tuple[float, float], ...],
+) -> None:
+    o3d = _open3d()
+    res = slice_mesh(_open_door_room(o3d), 0.3, RES, seeds_xy=seeds)
+    m = res.map
+    assert res.floor_triangles == 2 and res.floor_regions == 1 and res.free_regions == 1
+    xy = _centres(m)
+    dist, inside = _distance_to(DOOR_ROOM, xy)
+    occ = m.grid == OCCUPIED
+    assert dist[occ].max() <= RES + 1e-9 and occ[inside].all()  # walls within one cell of the mesh
+    assert _value(m, (3.0, 0.1)) == FREE and _value(m, (2.6, 0.1)) == FREE  # the gap is open
+    free_m2 = m.free_mask.sum() * m.cell_area_m2
+    assert abs(free_m2 - DOOR_ROOM_INSIDE_M2) <= 0.05 * DOOR_ROOM_INSIDE_M2, free_m2
+    outside = (xy[..., 0] < 0) | (xy[..., 0] > 6) | (xy[..., 1] < 0) | (xy[..., 1] > 4)
+    assert not (m.grid[outside] == FREE).any(), "a cell outside the walls is free"
+    in_room = (xy[..., 0] > 0.2 + RES) & (xy[..., 0] < 5.8 - RES) & (xy[..., 1] > 0.2 + RES)
+    assert (m.grid[in_room & (xy[..., 1] < 3.8 - RES)] == FREE).all()
+
+
+def test_floors_count_only_upward_below_the_plane_and_inside_the_walls() -> None:
+    o3d = _open3d()
+    room = _open_door_room(o3d, floor=False)
+    # a ground plane around the building, a table top above the plane, a storey 3 m below
+    ground = _box(o3d, (-5.0, -5.0, 11.0, 9.0), -0.2, -0.05)
+    table = _box(o3d, (1.0, 1.0, 2.0, 2.0), 0.7, 0.75)
+    basement = _box(o3d, (0.0, 0.0, 6.0, 4.0), -3.1, -3.0)
+    res = slice_mesh(room + ground + table + basement, 0.3, RES)
+    assert res.floor_triangles == 2  # the ground's top only
+    m = res.map
+    xy = _centres(m)
+    outside = (xy[..., 0] < 0) | (xy[..., 0] > 6) | (xy[..., 1] < 0) | (xy[..., 1] > 4)
+    assert not (m.grid[outside] == FREE).any() and _value(m, (3.0, 2.0)) == FREE
+    # no floor within the band (a storey 3 m down): the walls' rule, and an open door is an error
+    with pytest.raises(UsageError, match="encloses no region and the model has no floor"):
+        slice_mesh(room + basement, 0.3, RES)
+    assert slice_mesh(room + basement, 0.3, RES, floor_band_m=3.5).floor_triangles == 2
+    # a single-sided floor whose face points down (wound the wrong way) is not walkable floor
+    v_floor = np.array([(0.0, 0.0, 0.0), (6.0, 0.0, 0.0), (6.0, 4.0, 0.0), (0.0, 4.0, 0.0)])
+    f_floor = np.array([(0, 2, 1), (0, 3, 2)])  # clockwise seen from above: normal -z
+    v_room, f_room = np.asarray(room.vertices), np.asarray(room.triangles)
+    both = (np.vstack([v_room, v_floor]), np.vstack([f_room, f_floor + len(v_room)]))
+    upward = (both[0], np.vstack([f_room, f_floor[:, ::-1] + len(v_room)]))
+    assert slice_mesh(upward, 0.3, RES).floor_regions == 1
+    with pytest.raises(UsageError, match="encloses no region and the model has no floor"):
+        slice_mesh(both, 0.3, RES)
+    with pytest.raises(UsageError, match=r"floor_band_m must be >= 0"):
+        slice_mesh(room, 0.3, RES, floor_band_m=-1.0)
 
 
 def test_a_grid_too_fine_is_refused_before_allocating() -> None:
@@ -427,6 +497,29 @@ def test_cli_writes_a_loadable_map(
     assert "clean_map: maps/building.yaml" in (tmp_path / "mapkit.yaml").read_text()
 
 
+def test_cli_reads_an_open_door_room_from_its_floor(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    o3d = _open3d()
+    src = tmp_path / "open_door.ply"
+    assert o3d.io.write_triangle_mesh(str(src), _open_door_room(o3d))
+    monkeypatch.chdir(tmp_path)
+    assert main(["import-mesh", str(src), "--height", "0.3", "--seed", "3,2"]) == 0
+    text = capsys.readouterr().out
+    assert "floor   2 upward-facing triangles up to 2 m under the plane" in text, text
+    m = load_map(tmp_path / "open_door.yaml")
+    assert abs(m.free_mask.sum() * m.cell_area_m2 - DOOR_ROOM_INSIDE_M2) <= 0.05 * DOOR_ROOM_INSIDE_M2
+    assert m.mapkit_meta["import_mesh"]["floor_triangles"] == 2
+    # --floor-band 0: the walls' rule, which needs the seed and floods the margin
+    assert main(["import-mesh", str(src), "--height", "0.3", "--floor-band", "0", "--force"]) == 2
+    _one_line_error(capsys, "encloses no region")
+    walls_only = ["import-mesh", str(src), "--height", "0.3", "--floor-band", "0", "--force"]
+    assert main([*walls_only, "--seed", "3,2"]) == 0
+    assert "floor   none under the plane" in capsys.readouterr().out
+    flooded = load_map(tmp_path / "open_door.yaml")
+    assert flooded.free_mask.sum() * flooded.cell_area_m2 > 1.3 * DOOR_ROOM_INSIDE_M2
+
+
 def test_cli_refuses_existing_output_without_force(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -454,6 +547,7 @@ def test_cli_refuses_existing_output_without_force(
         (["room.ply", "--height", "0.3", "--resolution", "0"], "must be a number > 0"),
         (["room.ply", "--height", "0.3", "--seed", "1;2"], "expected X,Y"),
         (["room.ply", "--height", "0.3", "--up", "x"], "invalid choice"),
+        (["room.ply", "--height", "0.3", "--floor-band", "-1"], "--floor-band"),
     ],
 )
 def test_cli_bad_input_exit_2_and_nothing_written(

@@ -18,6 +18,7 @@ from mapkit.cli.common import (
 __all__ = ["add_parser"]
 
 _DEFAULT_MAX_CELLS = 100_000_000  # mapkit.occupancy.mesh.DEFAULT_MAX_CELLS (not imported: --help stays light)
+_DEFAULT_FLOOR_BAND_M = 2.0  # mapkit.occupancy.mesh.DEFAULT_FLOOR_BAND_M
 
 
 def _parse_seed(text: str) -> tuple[float, float]:
@@ -45,6 +46,7 @@ def _cmd_import_mesh(args: argparse.Namespace) -> int:
         margin_m=args.margin,
         seeds_xy=args.seed,
         fill_solids=not args.no_fill,
+        floor_band_m=args.floor_band,
         max_cells=args.max_cells,
         force=args.force,
     )
@@ -59,6 +61,13 @@ def _cmd_import_mesh(args: argparse.Namespace) -> int:
         f"slice   z = {res.plane_z_m:.3f} m: {res.segments} segments "
         f"({res.filled_segments} in closed outlines, filled; {res.open_segments} open, lines only)"
     )
+    if res.floor_triangles:
+        say(
+            f"floor   {res.floor_triangles} upward-facing triangles up to {args.floor_band:g} m under "
+            f"the plane: free space from the floor in {res.floor_regions} of the free regions"
+        )
+    else:
+        say("floor   none under the plane: the regions the walls enclose are free")
     area = m.cell_area_m2
     say(
         f"map     {m.width_px} x {m.height_px} px at {m.resolution_m:g} m/px, origin "
@@ -78,15 +87,17 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         help="slice a 3D building model (OBJ, PLY, STL, GLB) into an occupancy map",
         description="Slice a 3D model at the scanner's height into a map_server map (trinary PGM + "
         "YAML): every surface the plane z = HEIGHT crosses (walls, pillars, furniture legs) becomes "
-        "occupied, and the inside of closed outward-facing bodies is filled; the regions enclosed "
-        "by walls become free (or only those holding a --seed), and everything connected to the "
-        "map's edge stays unknown. The map frame is the model's XY frame. Reads what Open3D reads: "
+        "occupied, and the inside of closed outward-facing bodies is filled. Free space is where "
+        "the model has a floor under the plane (upward-facing surfaces within --floor-band), so an "
+        "open outside door leaves the outside unknown; a region without floor is free when the walls "
+        "enclose it. --seed keeps only the regions holding a seed. The map frame is the model's XY frame. Reads what Open3D reads: "
         "OBJ, PLY, STL, OFF, glTF/GLB. See docs/import_mesh.md.",
         epilog="examples:\n"
         "  mapkit import-mesh building.obj --height 0.3                # writes building.yaml + .pgm\n"
         "  mapkit import-mesh office.glb --height 0.25 --up y -o maps/office.yaml\n"
         "  mapkit import-mesh plant.stl --height 0.3 --scale 0.001 --resolution 0.025   # model in mm\n"
-        "  mapkit import-mesh house.ply --height 0.3 --from-lowest --seed 2.5,1.0 --force",
+        "  mapkit import-mesh house.ply --height 0.3 --from-lowest --seed 2.5,1.0 --force\n"
+        "  mapkit import-mesh shell.obj --height 0.3 --floor-band 0    # walls alone decide the free space",
         formatter_class=help_formatter(),
     )
     p.add_argument("mesh", type=Path, help="the model: .obj, .ply, .stl, .off, .glb or .gltf")
@@ -140,6 +151,14 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         default=0.5,
         metavar="M",
         help="unknown border around the cut (m, default %(default)s)",
+    )
+    p.add_argument(
+        "--floor-band",
+        type=non_negative_float,
+        default=_DEFAULT_FLOOR_BAND_M,
+        metavar="M",
+        help="upward-facing surfaces wholly below the plane and at most M under it are floor, and "
+        "a region with floor is free only where the floor is (m, default %(default)s; 0 ignores floors)",
     )
     p.add_argument(
         "--no-fill",

@@ -24,9 +24,16 @@ Steps (all vectorized numpy/OpenCV; no per-pixel or per-triangle Python loops):
    lines. Inward-facing shells (a scanned room) have winding -1 and stay empty.
 4. **Lines**: every segment is drawn one cell thick (8-connected), so surfaces thinner than a
    cell still block the 4-connected flood fill of step 5.
-5. **Free**: the 4-connected regions of non-occupied cells. Regions touching the image border
-   are outside (unknown); by default every other region is free. With seeds, only the regions
-   holding a seed are free (a seed may also pick the outside of a building with an open door).
+5. **Floor**: upward-facing triangles (normal within 30 degrees of +z) lying wholly below the
+   plane and at most ``floor_band_m`` under it are the walkable floor; their union is
+   rasterized (cell centres inside, the same winding scanline as step 3) and kept inside the
+   cut's extent (the walls' bounding box), so a ground plane or terrain around the building
+   never counts.
+6. **Free**: the 4-connected regions of non-occupied cells. A region with floor under it is
+   free where the floor is, whether the walls enclose it or not (a building with an open
+   outside door keeps its inside and nothing of the outside). A region without floor keeps
+   the rule for models without floors: free when the walls enclose it (it touches no image
+   border), unknown otherwise. With seeds, only the regions holding a seed are considered.
 
 The grid covers the segments' XY bounding box plus ``margin_m`` and one cell, with cell edges
 on multiples of ``resolution_m`` in the model frame, and the YAML origin is that corner
@@ -51,6 +58,7 @@ from mapkit.geometry import Pose2D
 from mapkit.occupancy.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap, save_map
 
 __all__ = [
+    "DEFAULT_FLOOR_BAND_M",
     "DEFAULT_MAX_CELLS",
     "MESH_SUFFIXES",
     "MeshError",
@@ -69,6 +77,13 @@ HeightFrom = Literal["origin", "lowest"]
 
 #: File name endings Open3D reads triangle meshes from.
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
+
+#: Default depth of the floor band: upward-facing surfaces at most this far below the plane
+#: (and wholly below it) are floor; 0 ignores floors (every model is read by its walls alone).
+DEFAULT_FLOOR_BAND_M = 2.0
+
+#: A triangle is floor when its normal is within this angle of +z (ramps up to 30 degrees).
+FLOOR_MAX_TILT_RAD = math.radians(30.0)
 
 #: Grids larger than this are refused before any allocation (100 M cells: 100 MB as int8,
 #: about 1 GB of working arrays while filling).
@@ -100,6 +115,9 @@ class MeshSlice:
         filled_segments: segments of closed, consistently oriented outlines (solid inside).
         open_segments: segments of open or inconsistently oriented outlines (line only).
         free_regions: 4-connected free regions in the map.
+        floor_triangles: upward-facing triangles counted as floor (0: no floor, the walls'
+            rule alone).
+        floor_regions: free regions whose free space came from the floor under them.
     """
 
     map: OccupancyMap
@@ -110,6 +128,8 @@ class MeshSlice:
     filled_segments: int
     open_segments: int
     free_regions: int
+    floor_triangles: int = 0
+    floor_regions: int = 0
 
 
 @dataclass(frozen=True)
@@ -324,6 +344,47 @@ def _line_cells(seg_g: FloatArray, height_px: int, width_px: int) -> BoolArray:
     return np.asarray(img > 0)
 
 
+def floor_triangles(vertices: FloatArray, triangles: IntArray, plane_z_m: float, band_m: float) -> IntArray:
+    """``(F,)`` indices of the triangles that are walkable floor under the plane ``z = plane_z_m``.
+
+    Floor: the normal (right-hand rule over the vertex order) within :data:`FLOOR_MAX_TILT_RAD`
+    of +z, every vertex below the plane and none more than ``band_m`` under it. ``band_m = 0``
+    finds none.
+    """
+    if band_m <= 0.0:
+        return np.zeros(0, dtype=np.int64)
+    p = vertices[triangles]  # (M, 3, 3)
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    norm = np.linalg.norm(n, axis=1)
+    z = p[:, :, 2]
+    up = n[:, 2] >= math.cos(FLOOR_MAX_TILT_RAD) * np.maximum(norm, 1e-300)
+    below = (z.max(axis=1) < plane_z_m) & (z.min(axis=1) >= plane_z_m - band_m)
+    return np.flatnonzero(up & below & (norm > 0.0))
+
+
+def _floor_cells(
+    vertices: FloatArray,
+    tri: IntArray,
+    lo_g: FloatArray,
+    hi_g: FloatArray,
+    resolution_m: float,
+    origin_g: FloatArray,
+    height_px: int,
+    width_px: int,
+) -> BoolArray:
+    """``(H, W)`` cells whose centre lies on one of the floor triangles ``tri`` (upward, so
+    counter-clockwise seen from above: winding +1 inside) and inside the box ``lo_g .. hi_g``
+    (grid cells, the walls' extent)."""
+    xy = vertices[tri][:, :, :2] / resolution_m - origin_g  # (F, 3, 2) grid cells, y up
+    edges = np.stack([xy[:, _E0], xy[:, _E1]], axis=2).reshape(-1, 2, 2)  # (3F, 2, 2)
+    cells = _solid_cells(edges, height_px, width_px)
+    cols = np.arange(width_px) + 0.5
+    rows_up = height_px - 1 - np.arange(height_px) + 0.5  # cell-centre y of each image row
+    in_x = (cols >= lo_g[0]) & (cols <= hi_g[0])
+    in_y = (rows_up >= lo_g[1]) & (rows_up <= hi_g[1])
+    return np.asarray(cells & in_y[:, None] & in_x[None, :])
+
+
 # ================================================================= slicing
 
 
@@ -348,6 +409,7 @@ def slice_mesh(
     margin_m: float = 0.5,
     seeds_xy: Sequence[tuple[float, float]] = (),
     fill_solids: bool = True,
+    floor_band_m: float = DEFAULT_FLOOR_BAND_M,
     max_cells: int = DEFAULT_MAX_CELLS,
 ) -> MeshSlice:
     """Slice a mesh at ``height_m`` into a trinary occupancy map (see the module docstring).
@@ -365,6 +427,8 @@ def slice_mesh(
         seeds_xy: map-frame points (m); when given, only the regions holding them are free.
         fill_solids: fill the inside of closed outward-facing outlines (walls, pillars);
             ``False`` draws only the lines.
+        floor_band_m: upward-facing surfaces wholly below the plane and at most this far under
+            it are floor; a region with floor is free where the floor is (0: ignore floors).
         max_cells: refuse (with :class:`UsageError`) a grid with more cells than this.
 
     Returns:
@@ -378,6 +442,7 @@ def slice_mesh(
     resolution_m = _check_number(resolution_m, "resolution_m", positive=True)
     scale = _check_number(scale, "scale", positive=True)
     margin_m = _check_number(margin_m, "margin_m", minimum=0.0)
+    floor_band_m = _check_number(floor_band_m, "floor_band_m", minimum=0.0)
     if up not in ("z", "y"):
         raise UsageError(f"up must be 'z' or 'y', got {up!r}")
     if height_from not in ("origin", "lowest"):
@@ -426,6 +491,25 @@ def slice_mesh(
     for edge in (labels[0], labels[-1], labels[:, 0], labels[:, -1]):
         outside[edge] = True
     outside[0] = True  # cv2's label of the zero pixels: the occupied cells
+    floor_tri = floor_triangles(vertices, triangles, plane_z, floor_band_m)
+    if floor_tri.size:
+        floor = (
+            _floor_cells(
+                vertices,
+                triangles[floor_tri],
+                xy.min(axis=0) / resolution_m - lo,
+                xy.max(axis=0) / resolution_m - lo,
+                resolution_m,
+                lo,
+                height_px,
+                width_px,
+            )
+            & ~occupied
+        )
+    else:
+        floor = np.zeros_like(occupied)
+    has_floor = np.bincount(labels[floor], minlength=n_labels) > 0
+    has_floor[0] = False
     if seeds_xy:
         chosen = np.zeros(n_labels, dtype=bool)
         for x, y in seeds_xy:
@@ -434,13 +518,20 @@ def slice_mesh(
                 raise UsageError(f"seed ({x:g}, {y:g}) m lies on a wall at z = {plane_z:.3f} m")
             chosen[labels[r, c]] = True
     else:
-        chosen = ~outside
+        chosen = ~outside | has_floor
         if not chosen.any():
             raise UsageError(
-                f"{desc}: the cut at z = {plane_z:.3f} m encloses no region (every cell that is not a "
-                f"wall connects to the map's edge: an open outside door?): give --seed X,Y inside"
+                f"{desc}: the cut at z = {plane_z:.3f} m encloses no region and the model has no "
+                f"floor under it (every cell that is not a wall connects to the map's edge: an open "
+                f"outside door?): give --seed X,Y inside"
             )
-    free = chosen[labels] & ~occupied
+    # a region with floor: free where the floor is; one without: free when enclosed (or seeded)
+    free = chosen[labels] & ~occupied & np.where(has_floor[labels], floor, True)
+    if not free.any():
+        raise UsageError(
+            f"{desc}: the cut at z = {plane_z:.3f} m leaves no free cell (the seeded regions have "
+            f"no floor under the plane): check --seed and --floor-band"
+        )
     grid = np.full((height_px, width_px), UNKNOWN, dtype=np.int8)
     grid[free] = FREE
     grid[occupied] = OCCUPIED
@@ -451,6 +542,8 @@ def slice_mesh(
             "up": up,
             "scale": scale,
             "fill_solids": fill_solids,
+            "floor_band_m": floor_band_m,
+            "floor_triangles": int(floor_tri.size),
         }
     }
     m = OccupancyMap(grid=grid, resolution_m=resolution_m, origin=origin, mapkit_meta=meta)
@@ -462,7 +555,9 @@ def slice_mesh(
         segments=int(seg.shape[0]),
         filled_segments=int(closed.sum()),
         open_segments=int((~closed).sum()),
-        free_regions=int(chosen.sum()),
+        free_regions=int(np.unique(labels[free]).size),
+        floor_triangles=int(floor_tri.size),
+        floor_regions=int(np.unique(labels[free & has_floor[labels]]).size),
     )
 
 
@@ -501,6 +596,7 @@ def import_mesh_file(
     margin_m: float = 0.5,
     seeds_xy: Sequence[tuple[float, float]] = (),
     fill_solids: bool = True,
+    floor_band_m: float = DEFAULT_FLOOR_BAND_M,
     max_cells: int = DEFAULT_MAX_CELLS,
     force: bool = False,
 ) -> MeshImport:
@@ -530,6 +626,7 @@ def import_mesh_file(
         margin_m=margin_m,
         seeds_xy=seeds_xy,
         fill_solids=fill_solids,
+        floor_band_m=floor_band_m,
         max_cells=max_cells,
     )
     meta = {"import_mesh": {**res.map.mapkit_meta["import_mesh"], "source_sha256": sha256_file(src)}}
