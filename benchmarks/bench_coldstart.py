@@ -15,6 +15,8 @@ its subprocess (process start to files written):
      the map and poses and writes its ranges: target **>= 8x** slower than synth;
    * the same synth again twice with the same cache ("the tenth": the first run must be as
      fast);
+   * the same synth with ``--threads 1``: what a process keeping the other core busy leaves
+     it (the naive baseline is one thread too), also to be **>= 8x** faster than naive;
    * "cold": the same synth with ``NUMBA_CACHE_DIR`` an empty directory (numba compiles on
      the first call, as before the warm-up existed; measured before issue 9: 14.7 s cold,
      2.8-3.2 s warm).
@@ -189,6 +191,13 @@ def main() -> None:
             steps[name].update(wall_s=wall, raycast_rays_per_s=meta["timing"]["rays_per_s"])
             print(f"{name}: mapkit synth --n {N_SCANS} {wall:.2f} s end to end", flush=True)
 
+        # 2b. the same with one thread: what a busy neighbour on this 2-core machine leaves it
+        steps["synth_one_thread"] = {"load_before": load_now()}
+        wall, out = timed([*synth, "-o", "ds_one", "--threads", "1"], tmp, env)
+        meta = json.loads((tmp / "ds_one" / "meta.json").read_text())
+        steps["synth_one_thread"].update(wall_s=wall, raycast_rays_per_s=meta["timing"]["rays_per_s"])
+        print(f"synth_one_thread: mapkit synth --n {N_SCANS} --threads 1 {wall:.2f} s end to end", flush=True)
+
         # 3. the naive baseline on the same 18 M rays
         steps["naive"] = {"load_before": load_now()}
         wall, _ = timed([py, "-c", NAIVE_SCRIPT, str(map_yaml), "ds0/poses.npy", "naive.npy"], tmp, env)
@@ -240,6 +249,7 @@ def main() -> None:
     first = steps["synth_first"]["wall_s"]
     later = [steps["synth_second"]["wall_s"], steps["synth_third"]["wall_s"]]
     ratio = steps["naive"]["wall_s"] / first
+    ratio_one = steps["naive"]["wall_s"] / steps["synth_one_thread"]["wall_s"]
     cores = available_cores()
     idle = all(
         steps["train_after_synth"][k]["other_load_cores"] < 0.5
@@ -270,16 +280,20 @@ def main() -> None:
             "cold_over_first": steps["synth_cold"]["wall_s"] / first,
             "naive_s": steps["naive"]["wall_s"],
             "ratio_naive_over_first": ratio,
+            "synth_one_thread_s": steps["synth_one_thread"]["wall_s"],
+            "ratio_naive_over_one_thread": ratio_one,
             "train_threads_printed": steps["train_after_synth"]["threads_printed"],
             "train_torch_get_num_threads": steps["train_after_synth"]["torch_get_num_threads"],
         },
         "targets": {
             "ratio_naive_over_first": f">= {TARGET_RATIO_TO_NAIVE:g}",
+            "ratio_naive_over_one_thread": f">= {TARGET_RATIO_TO_NAIVE:g} (the naive raycast is one thread)",
             "first_as_fast_as_later": "first_over_later_median ~ 1",
             "train_threads": f"{cores} (every core of an otherwise idle machine)",
         },
         "met": {
             "ratio_naive_over_first": ratio >= TARGET_RATIO_TO_NAIVE,
+            "ratio_naive_over_one_thread": ratio_one >= TARGET_RATIO_TO_NAIVE,
             # judged only when the machine was idle: with another process keeping a core
             # busy, fewer threads is the right choice (see mapkit.threads)
             "train_threads": (steps["train_after_synth"]["torch_get_num_threads"] == cores if idle else None),

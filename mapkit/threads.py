@@ -26,7 +26,11 @@ processes". Idle and iowait are free time; steal (the hypervisor running other g
 is not counted, it slows every thread alike.
 
 The first measurement in a process samples for :data:`_SAMPLE_S` (0.1 s: short enough
-for a command line tool, long enough that the counters' 10 ms ticks do not decide it).
+for a command line tool, long enough that the counters' 10 ms ticks do not decide it),
+unless :func:`start_sampling` took a first reading earlier: every ``mapkit`` command does
+so before it parses its arguments, so its first choice measures over its own start-up
+(imports, reading inputs: 0.1 s or more) instead of sleeping 0.1 s; where less than
+0.1 s has passed it waits only for the rest.
 The result is kept for :data:`_CACHE_S`, so a caller asking once per batch does not pay
 the sampling each time; after that the next call measures over the interval since the
 previous measurement if that is at most :data:`_WINDOW_MAX_S` old (no waiting), else it
@@ -45,7 +49,7 @@ import os
 import threading
 import time
 
-__all__ = ["available_cores", "choose_threads", "other_load"]
+__all__ = ["available_cores", "choose_threads", "other_load", "start_sampling"]
 
 #: Length of a fresh sample of the CPU counters, seconds.
 _SAMPLE_S = 0.1
@@ -168,11 +172,14 @@ def _measure() -> float:
     now = _read()
     if now is None:
         return max(0.0, _load_average() - _own_load_share())
-    if prev is None or not _SAMPLE_S <= now[0] - prev[0] <= _WINDOW_MAX_S:
+    if prev is not None and now[0] - prev[0] < _SAMPLE_S:  # a reading just taken: wait the rest
+        time.sleep(_SAMPLE_S - (now[0] - prev[0]))
+        now = _read()
+    elif prev is None or now[0] - prev[0] > _WINDOW_MAX_S:
         time.sleep(_SAMPLE_S)
         prev, now = now, _read()
-        if now is None:  # /proc/stat vanished between the reads
-            return max(0.0, _load_average() - _own_load_share())
+    if now is None:  # /proc/stat vanished between the reads
+        return max(0.0, _load_average() - _own_load_share())
     _last_reading = now
     return _other_busy(prev, now)
 
@@ -181,6 +188,19 @@ _lock = threading.Lock()
 _last_reading: _Reading | None = None
 # (monotonic time, value) of the latest measurement
 _cached: tuple[float, float] | None = None
+
+
+def start_sampling() -> None:
+    """Take a first reading of the CPU counters now, without waiting, if there is none.
+
+    The next :func:`other_load` (at least :data:`_SAMPLE_S` later, or it waits for the
+    rest) then measures over the time since, so a command that calls this first pays no
+    0.1 s sample for its first thread choice. Does nothing without ``/proc/stat``.
+    """
+    global _last_reading
+    with _lock:
+        if _last_reading is None:
+            _last_reading = _read()
 
 
 def other_load() -> float:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -233,6 +235,32 @@ def test_backends_agree_on_the_apartment(apartment: OccupancyMap, monkeypatch: p
     slow = Raycaster(apartment, backend="numpy").cast(poses, angles, 30.0)
     assert np.array_equal(np.isinf(fast), np.isinf(slow))
     assert np.max(np.abs(fast - slow)) <= 1e-5
+
+
+@pytest.mark.skipif(not numba_available(), reason="numba is not installed")
+def test_one_thread_warns_nothing_and_survives_a_fork() -> None:
+    """The serial kernel (compiled with numba's parallel pipeline, without a prange) says
+    nothing, runs no parallel region, and a process forked after it still casts on one thread."""
+    code = (
+        "import multiprocessing as mp, warnings\n"
+        "warnings.simplefilter('error')\n"
+        "import numpy as np\n"
+        "from mapkit.occupancy.generate import generate_apartment\n"
+        "from mapkit.scans.raycast import Raycaster\n"
+        "r = Raycaster(generate_apartment(3, seed=1), backend='numba')\n"
+        "pose, angles = np.array([[6.0, 8.0, 0.3]]), np.linspace(0, 6, 90)\n"
+        "out = r.cast(pose, angles, 30.0, threads=1)\n"
+        "def child(q):\n"
+        "    q.put(r.cast(pose, angles, 30.0, threads=1))\n"
+        "if __name__ == '__main__':\n"
+        "    ctx = mp.get_context('fork'); q = ctx.Queue(); p = ctx.Process(target=child, args=(q,))\n"
+        "    p.start(); again = q.get(timeout=120); p.join(120)\n"
+        "    assert p.exitcode == 0 and np.array_equal(out, again, equal_nan=True)\n"
+        "    print('ok', int(np.isfinite(out).sum()))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith("ok ") and int(done.stdout.split()[1]) > 0, done.stdout + done.stderr
 
 
 @pytest.mark.parametrize("unknown", ["occupied", "free"])

@@ -220,6 +220,20 @@ def test_no_return_encoding(five_beams: ScannerModel, mode: str, fill: float) ->
     np.testing.assert_array_equal(out[~kept], np.full((~kept).sum(), fill, dtype=np.float32))
 
 
+@pytest.mark.parametrize(("range_min", "range_max"), [(0.1, 5.6), (0.5, 10.0), (0.0, 30.0), (0.02, 1e39)])
+def test_float32_ranges_are_encoded_as_their_float64_values(range_min: float, range_max: float) -> None:
+    """float32 input is compared in float32 (no float64 copy): the same beams are no returns."""
+    s = ScannerModel("f", tuple(np.linspace(0.0, 6.0, 8)), range_min, range_max)
+    edges = [range_min, min(range_max, 3e38)]
+    near = np.array(
+        [np.nextafter(np.float32(e), np.float32(d)) for e in edges for d in (-np.inf, np.inf)]
+        + [np.float32(e) for e in edges],
+        dtype=np.float32,
+    )
+    raw32 = np.resize(np.concatenate([near, np.array([np.inf, np.nan, 1.0], np.float32)]), (3, 8))
+    np.testing.assert_array_equal(s.encode_no_return(raw32), s.encode_no_return(raw32.astype(np.float64)))
+
+
 def test_no_return_value(five_beams: ScannerModel) -> None:
     assert five_beams.no_return_value == math.inf
     assert math.isnan(ScannerModel("n", (0.0,), 0.0, 1.0, no_return="nan").no_return_value)

@@ -110,6 +110,29 @@ def test_a_measurement_is_reused_for_a_moment(monkeypatch: pytest.MonkeyPatch) -
     assert len(calls) == 2  # but a long run adapts
 
 
+@needs_proc_stat
+def test_a_reading_taken_at_start_up_saves_the_first_sample(monkeypatch: pytest.MonkeyPatch) -> None:
+    slept: list[float] = []
+    monkeypatch.setattr(threads.time, "sleep", lambda s: slept.append(s))
+    _fresh(monkeypatch)
+    threads.start_sampling()
+    first = threads._last_reading
+    assert first is not None
+    threads.start_sampling()  # a second call keeps the first reading
+    assert threads._last_reading is first
+    # 0.3 s later (a command's imports): measured over the interval, no sleep at all
+    monkeypatch.setattr(threads, "_last_reading", (first[0] - 0.3, first[1], first[2]))
+    assert threads.other_load() >= 0.0 and slept == []
+    # only 0.02 s later: it waits for the rest of the sample, not a whole one
+    _fresh(monkeypatch)
+    threads.start_sampling()
+    r = threads._last_reading
+    assert r is not None
+    monkeypatch.setattr(threads, "_last_reading", (r[0] - 0.02, r[1], r[2]))
+    threads.other_load()
+    assert len(slept) == 1 and threads._SAMPLE_S - 0.03 < slept[0] < threads._SAMPLE_S - 0.01
+
+
 def test_without_proc_stat_the_load_average_less_this_process_is_used(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:

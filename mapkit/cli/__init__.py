@@ -63,6 +63,9 @@ def build_parser() -> Parser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from mapkit.threads import start_sampling
+
+    start_sampling()  # before the parser's imports: the first thread choice measures over them
     return run(argv, build_parser(), "mapkit")
 
 

@@ -329,6 +329,9 @@ def effects_from_args(args: argparse.Namespace, scanner: ScannerModelT | None = 
 
 def run(argv: Sequence[str] | None, parser: argparse.ArgumentParser, prog: str) -> int:
     """Parse and run; map known errors to one line and exit code 2."""
+    from mapkit.threads import start_sampling
+
+    start_sampling()  # the first thread choice then measures over the start-up, not a 0.1 s sleep
     args = parser.parse_args(argv)
     func: Handler | None = getattr(args, "func", None)
     if func is None:

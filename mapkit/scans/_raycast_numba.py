@@ -24,9 +24,19 @@ reference.
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 from numba import njit, prange
+from numba.core.errors import NumbaPerformanceWarning
+
+# cast_kernel_serial is compiled with the parallel pipeline on purpose, without a prange:
+# numba warns that nothing was parallelized, which is the point (see its docstring)
+warnings.filterwarnings(
+    "ignore",
+    message=r"(?s).*no transformation for parallel execution.*_raycast_numba\.py",
+    category=NumbaPerformanceWarning,
+)
 
 # Copies of mapkit.scans.raycast's constants (tests check they agree). They live here because
 # numba freezes globals into its on-disk cache, which only this file's changes invalidate.
@@ -394,11 +404,20 @@ def cast_kernel(A, Wp, W, H, us, vs, yaws, ca, sa, res, range_max_m, rmax, leapm
         )
 
 
-@njit(cache=True, fastmath=False, nogil=True)
+@njit(parallel=True, cache=True, fastmath=False, nogil=True)
 def cast_kernel_serial(A, Wp, W, H, us, vs, yaws, ca, sa, res, range_max_m, rmax, leapmin, free_outside, out):  # type: ignore[no-untyped-def]
-    """:func:`cast_kernel` on the calling thread only: no thread pool is started, so it
-    suits one thread per process (per-scan scoring, forked workers) and costs no
-    scheduling on small batches."""
+    """:func:`cast_kernel` on the calling thread only: no work is ever scheduled on numba's
+    thread pool, so it suits one thread per process (per-scan scoring, workers) and costs
+    no scheduling on small batches.
+
+    A plain ``range`` loop, compiled with ``parallel=True`` all the same: numba's parallel
+    pipeline (its passes drop array aliases that the inlined helpers create: a third fewer
+    reference-count calls in the compiled code, 50 against 73) makes this loop 1.75x
+    faster on one thread than the default pipeline does (50,000 scans of 360 beams on an
+    unseen apartment: 1.29 s against 2.25 s, the same ranges bit for bit; measured
+    2026-12-24, numba 0.68, AMD EPYC). With no ``prange`` there is no parallel region:
+    numba starts its (idle) threading layer when the kernel loads from the cache, and a
+    process forked after it still casts on one thread (``tests/test_raycast.py``)."""
     for i in range(us.shape[0]):
         _cast_pose(
             A, Wp, W, H, us[i], vs[i], yaws[i], ca, sa, res, range_max_m, rmax, leapmin, free_outside, out[i]

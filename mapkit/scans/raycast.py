@@ -459,7 +459,7 @@ class Raycaster:
             pool = int(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
             want = min(choose_threads(threads), pool)
             chunk = max(1, _CHUNK_RAYS_NUMBA // nbeams)
-            if want == 1:  # no thread pool at all: cheaper for small batches, safe to fork after
+            if want == 1:  # nothing scheduled on the thread pool: cheaper for small batches
                 for i0 in range(0, n, chunk):
                     u, v, yaw = _image_poses(m, p[i0 : i0 + chunk])
                     self._kernels.cast_kernel_serial(

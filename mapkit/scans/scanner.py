@@ -227,14 +227,23 @@ class ScannerModel:
         those become ``+inf``, ``range_max_m`` or ``NaN`` according to :attr:`no_return`.
         Everything else is kept. Returns a new float32 array of the same shape.
         """
-        r = np.asarray(ranges_m, dtype=np.float64)
+        r = np.asarray(ranges_m)
+        if r.dtype != np.float32:
+            r = r.astype(np.float64, copy=False)
         if r.ndim == 0 or r.shape[-1] != self.beam_count:
             raise UsageError(
                 f"scanner {self.name!r} has {self.beam_count} beams, but the ranges have shape {r.shape}"
             )
+        hi: float | np.float32 = self.range_max_m
+        lo: float | np.float32 = self.range_min_m
+        if r.dtype == np.float32:  # compared in float32 with the limits rounded inwards: same test
+            with np.errstate(over="ignore"):
+                hi32, lo32 = np.float32(self.range_max_m), np.float32(self.range_min_m)
+            hi = hi32 if float(hi32) <= self.range_max_m else np.nextafter(hi32, np.float32(-np.inf))
+            lo = lo32 if float(lo32) >= self.range_min_m else np.nextafter(lo32, np.float32(np.inf))
         with np.errstate(invalid="ignore"):
-            miss = ~np.isfinite(r) | (r > self.range_max_m) | (r < self.range_min_m)
-        out = r.astype(np.float32)
+            miss = ~np.isfinite(r) | (r > hi) | (r < lo)
+        out = r.astype(np.float32)  # a copy, also of float32 input
         out[miss] = self.no_return_value
         return out
 
