@@ -216,6 +216,7 @@ def _calibrate(method: str, m: Any, scanner: Any, model: Path | None, out: Path)
         "reached": cal.reached,
         "confident_score": cal.rule.confident_score,
         "confident_gap": cal.rule.confident_gap,
+        "confident_lead_z": cal.rule.confident_lead_z,
         "calibrate_s": time.perf_counter() - t0,
     }
 

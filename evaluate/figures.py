@@ -467,9 +467,10 @@ def error_heatmap_png(
 def precision_coverage_png(
     results: ScanResults, summary: EvaluationSummary, *, name: str | None = None
 ) -> bytes:
-    """PNG: precision against coverage as the score threshold moves (left), and both against the
-    threshold (right); the calibrated confident rule on this recording and on its synthetic
-    scans marked. Needs ``summary.confidence`` (a localizer that decides)."""
+    """PNG: precision against coverage as the score threshold moves and as the lead threshold
+    moves (left), and both against the score threshold (right); the calibrated confident rule
+    on this recording and on its synthetic scans marked. Needs ``summary.confidence`` (a
+    localizer that decides)."""
     from matplotlib.figure import Figure
 
     conf = summary.confidence
@@ -494,6 +495,14 @@ def precision_coverage_png(
         )
     else:
         ax.text(0.5, 0.5, "no scores", transform=ax.transAxes, ha="center", va="center")
+    lead = conf.lead_curve
+    if lead is not None and lead.threshold.size:
+        s_min = f" (score ≥ {cal.confident_score:.3f})" if cal is not None else ""
+        ax.step(
+            100 * np.r_[0.0, lead.coverage], 100 * np.r_[lead.precision[0], lead.precision], where="post",
+            color="#ff7f0e", lw=1.8, label=f"lead over the runner-up ≥ threshold{s_min}",
+        )  # fmt: skip
+        lows.append(float(lead.precision.min()))
     if math.isfinite(conf.precision):
         lows.append(conf.precision)
         ax.plot(

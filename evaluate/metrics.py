@@ -439,6 +439,7 @@ class CalibrationFigures:
     confident_score: float
     confident_gap: float
     source: str  # "calibrated now" or the calibration file it was loaded from
+    confident_lead_z: float = 0.0
 
     @classmethod
     def from_calibration(cls, cal: Any, source: str) -> CalibrationFigures:
@@ -453,6 +454,7 @@ class CalibrationFigures:
             confident_score=float(cal.rule.confident_score),
             confident_gap=float(cal.rule.confident_gap),
             source=source,
+            confident_lead_z=float(cal.rule.confident_lead_z),
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -470,6 +472,8 @@ class LocalizerDecisions:
         runner_up_poses: ``(N, 3)`` ``[x_m, y_m, yaw_rad]`` of the runner-up (another place;
             NaN when there is none).
         runner_up_score: ``(N,)`` its score.
+        runner_up_lead_z: ``(N,)`` the best's lead over it, beam by beam in standard errors
+            (:func:`mapkit.localize.decide.lead_z`; NaN without a runner-up or not computed).
         covariance: ``(N, 3, 3)`` covariance of the best pose (m², rad²; NaN: no pose).
         confident: ``(N,)`` the localizer's calibrated rule trusts the best pose.
         ambiguous: ``(N,)`` the runner-up explains the scan nearly as well.
@@ -490,6 +494,7 @@ class LocalizerDecisions:
     reasons: tuple[str, ...]
     calibration: CalibrationFigures | None = None
     gt_score: FloatArray | None = None
+    runner_up_lead_z: FloatArray | None = None
 
     def __post_init__(self) -> None:
         score = np.asarray(self.score, dtype=np.float64).reshape(-1)
@@ -514,6 +519,10 @@ class LocalizerDecisions:
             object.__setattr__(self, name, _frozen(np.asarray(getattr(self, name), dtype=np.float64)))
         if self.gt_score is not None:
             object.__setattr__(self, "gt_score", _frozen(np.asarray(self.gt_score, dtype=np.float64)))
+        lead = np.full(n, np.nan) if self.runner_up_lead_z is None else self.runner_up_lead_z
+        if np.shape(lead) != (n,):
+            raise ValueError(f"runner_up_lead_z must be {(n,)}, got {np.shape(lead)}")
+        object.__setattr__(self, "runner_up_lead_z", _frozen(np.asarray(lead, dtype=np.float64)))
         for name in ("confident", "ambiguous"):
             object.__setattr__(self, name, _frozen(np.asarray(getattr(self, name), dtype=bool)))
         object.__setattr__(self, "reasons", reasons)
@@ -548,6 +557,9 @@ class LocalizerDecisions:
         reasons = [""] * n
         score[idx] = hyp.scores[:, 0]
         runner[idx], runner_score[idx] = hyp.runner_up()
+        lead = np.full(n, np.nan)
+        if hyp.lead_z is not None:
+            lead[idx] = hyp.lead_z
         if hyp.covariance is not None:
             cov[idx] = hyp.covariance
         if hyp.confident is not None:
@@ -560,7 +572,7 @@ class LocalizerDecisions:
         if gt_score is not None:
             gts = np.full(n, np.nan)
             gts[idx] = np.asarray(gt_score, dtype=np.float64).reshape(-1)
-        return cls(score, runner, runner_score, cov, conf, amb, tuple(reasons), calibration, gts)
+        return cls(score, runner, runner_score, cov, conf, amb, tuple(reasons), calibration, gts, lead)
 
 
 @dataclass(frozen=True, eq=False)
@@ -762,8 +774,13 @@ class ConfidenceStats:
     ``coverage``: share of the ``evaluated`` scans flagged confident; ``precision``: share of
     the flagged that are a pose success (NaN when none is flagged); ``ambiguous``: scans
     flagged ambiguous. ``curve``: precision against coverage as a score threshold moves
-    (:func:`precision_coverage_curve`); ``calibration``: the rule's figures on its synthetic
-    scans.
+    (:func:`precision_coverage_curve`); ``lead_curve``: the same as the threshold on the lead
+    over the runner-up moves (:func:`mapkit.localize.decide.lead_z`), among the localized
+    scans that are not ambiguous and reach the rule's score threshold (the curve the
+    calibrated rule is one point of); ``calibration``: the rule's figures on its synthetic
+    scans. ``precision_without_suspect_ground_truth``: the precision when confident misses
+    whose ground-truth pose explains the scan clearly worse than the estimate
+    (:data:`GT_WORSE_BY`: the ground truth, not the localizer, is suspect) are left out.
     """
 
     evaluated: int
@@ -776,6 +793,12 @@ class ConfidenceStats:
     success_deg: float | None = POSE_SUCCESS[1]  # None: position only (heading not estimated)
     misses_gt_worse: int | None = None  # misses whose ground truth scores GT_WORSE_BY lower
     confident_misses_gt_worse: int | None = None  # the same among the confident misses
+    lead_curve: PrecisionCoverage | None = None
+
+    @property
+    def precision_without_suspect_ground_truth(self) -> float:
+        k = self.confident - (self.confident_misses_gt_worse or 0)
+        return self.confident_correct / k if k > 0 else math.nan
 
     @property
     def coverage(self) -> float:
@@ -793,12 +816,32 @@ class ConfidenceStats:
             "ambiguous": self.ambiguous,
             "success_within_m": self.success_m,
             "success_within_deg": self.success_deg,
+            "precision_without_suspect_ground_truth": self.precision_without_suspect_ground_truth,
             "score_threshold_coverage_at_precision_0.995": self.curve.best_coverage(0.995),
+            "lead_threshold_coverage_at_precision_0.997": (
+                None if self.lead_curve is None else self.lead_curve.best_coverage(0.997)
+            ),
             "calibration": None if self.calibration is None else self.calibration.to_dict(),
             "misses_where_ground_truth_scores_lower": self.misses_gt_worse,
             "confident_misses_where_ground_truth_scores_lower": self.confident_misses_gt_worse,
             "ground_truth_lower_by": GT_WORSE_BY,
         }
+
+
+def _lead_curve(
+    results: ScanResults, dec: LocalizerDecisions, correct: NDArray[np.bool_], n_eval: int
+) -> PrecisionCoverage | None:
+    """Precision against coverage of a threshold on the lead, among the localized scans that are
+    not ambiguous and reach the calibrated score threshold (``None`` without leads)."""
+    lead = np.asarray(dec.runner_up_lead_z, dtype=np.float64)
+    if not np.isfinite(lead).any() and not np.isinf(lead).any():
+        return None
+    s_min = dec.calibration.confident_score if dec.calibration is not None else 0.0
+    with np.errstate(invalid="ignore"):
+        eligible = results.localized & ~dec.ambiguous & (dec.score >= s_min)
+    # no runner-up: the largest lead; no lead computed (not localized): not flagged at any threshold
+    lead = np.where(np.isposinf(lead) | (eligible & np.isnan(lead)), 1e9, lead)
+    return precision_coverage_curve(np.where(eligible, lead, np.nan), correct, n_eval)
 
 
 #: chi-square quantiles (50 %, 95 %) for 2 (x, y) and 3 (x, y, yaw) degrees of freedom
@@ -1009,6 +1052,7 @@ def summarize(results: ScanResults) -> EvaluationSummary:
             confident_correct=int((flagged & correct).sum()),
             ambiguous=int((dec.ambiguous & ev).sum()),
             curve=precision_coverage_curve(score, correct, n_eval),
+            lead_curve=_lead_curve(results, dec, correct, n_eval),
             calibration=dec.calibration,
             success_deg=POSE_SUCCESS[1] if results.heading_estimated else None,
         )

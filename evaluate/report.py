@@ -257,6 +257,7 @@ def errors_csv_text(results: ScanResults) -> str:
     if dec is not None:
         ran = results.evaluated
         score, runner, runner_score = dec.score, dec.runner_up_poses, dec.runner_up_score
+        lead = np.asarray(dec.runner_up_lead_z, dtype=np.float64)
         cov = dec.covariance
         flags = [_bool_col(dec.confident, ran), _bool_col(dec.ambiguous, ran)]
         gt_score = dec.gt_score if dec.gt_score is not None else np.full(n, np.nan)
@@ -264,6 +265,7 @@ def errors_csv_text(results: ScanResults) -> str:
         gt_score = np.full(n, np.nan)
         score, runner_score = np.full(n, np.nan), np.full(n, np.nan)
         runner, cov = np.full((n, 3), np.nan), np.full((n, 3, 3), np.nan)
+        lead = np.full(n, np.nan)
         flags = [[""] * n, [""] * n]
     cols = [
         [str(s) for s in results.stamps_ns.tolist()],
@@ -281,6 +283,7 @@ def errors_csv_text(results: ScanResults) -> str:
         _fmt_col(runner[:, 1], ".6f"),
         _fmt_col(runner[:, 2], ".6f"),
         _fmt_col(runner_score, ".4f"),
+        _fmt_col(lead, ".3f"),
         *(_fmt_col(cov[:, a, b], ".6e") for a, b in COVARIANCE_ENTRIES),
         _fmt_col(gt_score, ".4f"),
         [_csv_field(r) for r in results.not_localized_reasons],
@@ -597,7 +600,11 @@ def index_html(
                 _row(f"calibration ({cal.source})", f"{cal.n_scans} synthetic scans", "", num=False),
                 _row("· coverage", _pct(cal.coverage), ""),
                 _row("· precision", _pct(cal.precision), f"target {_pct(cal.target_precision)}"),
-                _row("· rule", f"score ≥ {cal.confident_score:.3f}", f"lead ≥ {cal.confident_gap:.3f}"),
+                _row(
+                    "· rule",
+                    f"score ≥ {cal.confident_score:.3f}",
+                    f"lead ≥ {cal.confident_lead_z:.2f} standard errors, gap ≥ {cal.confident_gap:.3f}",
+                ),
             ]
         confidence = f'<table><tr><th colspan="3">Confidence</th></tr>{"".join(conf_rows)}</table>'
 

@@ -599,8 +599,7 @@ def _localize_staged(
     figures = CalibrationFigures.from_calibration(cal, source)
     tell(
         f"calib   {source} on {cal.n_scans} synthetic scans: {100 * cal.coverage:.1f} % confident at "
-        f"{100 * cal.precision:.1f} % precision (score >= {cal.rule.confident_score:.3f}, "
-        f"lead >= {cal.rule.confident_gap:.3f})"
+        f"{100 * cal.precision:.1f} % precision ({cal.rule.confidence_text()})"
     )
     if not cal.reached:
         say(

@@ -63,3 +63,64 @@ def test_calibration_keeps_the_strictest_of_equally_good_threshold_pairs() -> No
     flag = (best >= s) & (gap >= g)
     assert flag.tolist() == [True] * 4 + [False] * 2
     assert s > 0.85 and g > 0.2  # not a threshold that only just excludes the wrong ones
+
+
+# ------------------------------------------------------------------ the lead
+
+
+def test_the_lead_counts_how_many_beams_carry_the_difference() -> None:
+    """Two runner-ups 0.05 behind in score: one explains every beam a little worse (a lead
+    carried by the whole scan), the other explains the scan as well as the best except for a
+    few beams (a look-alike): the first lead is large, the second small."""
+    from mapkit.localize.decide import lead_z
+
+    rng = np.random.default_rng(0)
+    best = np.clip(0.9 + 0.02 * rng.standard_normal(180), 0, 1)
+    broad = best - 0.05 + 0.01 * rng.standard_normal(180)
+    few = best.copy()
+    few[:9] -= 1.0  # 9 of 180 beams: 0.05 of the score
+    assert best.mean() - broad.mean() == pytest.approx(0.05, abs=0.005)
+    assert best.mean() - few.mean() == pytest.approx(0.05, abs=1e-9)
+    assert lead_z(best, broad) > 20.0
+    assert 2.0 < lead_z(best, few) < 4.0
+    assert lead_z(best, best) == 0.0 and lead_z(best, best - 0.1) == math.inf
+    assert lead_z(best, best + 0.1) == -math.inf and math.isnan(lead_z(best[:1], best[:1]))
+    assert lead_z(np.r_[best, np.nan], np.r_[broad, 0.0]) == pytest.approx(lead_z(best, broad))
+
+
+def test_a_look_alike_runner_up_is_not_confident_where_a_clear_winner_is() -> None:
+    """The same scores (gap 0.1, well above the ambiguity gap): confident when the lead is
+    carried by the whole scan, not when it rests on a few beams (the look-alike runner-up)."""
+    rule = RULE.with_confidence(0.5, 0.0, 3.0)
+    poses = np.array([[1.0, 1.0, 0.0], [9.0, 1.0, 0.0]])
+    scores = np.array([0.9, 0.8])
+    assert decide(poses, scores, 150, rule, lead=25.0).confident
+    look_alike = decide(poses, scores, 150, rule, lead=2.1)
+    assert look_alike.localized and not look_alike.ambiguous and not look_alike.confident
+    assert not decide(poses, scores, 150, rule, lead=math.nan).confident
+    assert decide(poses[:1], scores[:1], 150, rule).confident  # no runner-up: nothing to lead
+    assert decide(poses, scores, 150, RULE, lead=0.1).confident  # an uncalibrated rule ignores it
+    # a low score still lowers confidence, whatever the lead
+    assert not decide(poses, np.array([0.45, 0.2]), 150, rule, lead=50.0).confident
+
+
+def test_the_lead_threshold_round_trips_and_old_rules_load() -> None:
+    r = RULE.with_confidence(0.4, 0.0, 2.5)
+    assert r.confident_lead_z == 2.5 and DecisionRule.from_dict(r.as_dict()) == r
+    old = {k: v for k, v in r.as_dict().items() if k != "confident_lead_z"}
+    assert DecisionRule.from_dict(old).confident_lead_z == 0.0  # a calibration file from before
+    assert "lead over the runner-up >= 2.50 standard errors" in r.confidence_text()
+    for bad in (-1.0, math.inf, math.nan):
+        with pytest.raises(UsageError, match="confident_lead_z"):
+            DecisionRule(confident_lead_z=bad)
+
+
+def test_choose_thresholds_takes_infinite_leads_and_ignores_nan() -> None:
+    from mapkit.localize.calibrate import choose_thresholds
+
+    best = np.array([0.9, 0.8, 0.85, 0.7, 0.6])
+    lead = np.array([math.inf, 12.0, 8.0, 1.5, math.nan])
+    correct = np.array([True, True, True, False, False])
+    s, z, reached = choose_thresholds(best, lead, correct, np.ones(5, dtype=bool), 0.99)
+    flag = (best >= s) & (lead >= z)
+    assert reached and flag.tolist() == [True, True, True, False, False] and z > 1.5

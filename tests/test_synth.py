@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -255,3 +256,27 @@ def test_missing_parent_directories_are_made(tmp_path: Path, apartment: Occupanc
     res = synthesize(apartment, scanner_preset("paper"), tmp_path / "data" / "run", SynthOptions(n=20))
     assert open_dataset(res.path).n == 20
     assert [p.name for p in (tmp_path / "data").iterdir()] == ["run"]  # no partial directory left
+
+
+def test_a_beam_that_reaches_unknown_space_returns_nothing_with_no_return() -> None:
+    """unknown="no_return": a ray stopped by an unknown cell before any occupied one is a no
+    return (nothing was measured there while mapping); one that hits a wall first keeps it."""
+    from mapkit.geometry import Pose2D
+    from mapkit.occupancy.occmap import FREE, OCCUPIED, UNKNOWN
+    from mapkit.scans.scanner import ScannerModel
+    from mapkit.scans.synth import ScanMaker
+
+    grid = np.full((40, 60), OCCUPIED, dtype=np.int8)
+    grid[5:35, 5:55] = FREE
+    grid[5:35, 45:55] = UNKNOWN  # the east end of the room was never seen
+    m = OccupancyMap(grid=grid, resolution_m=0.1, origin=Pose2D())
+    sc = ScannerModel("four", (0.0, math.pi / 2, math.pi, -math.pi / 2), 0.05, 20.0)
+    pose = np.array([[2.0, 2.0, 0.0]])  # east: unknown at x 4.5 m; north, west, south: walls
+    rng = np.random.default_rng(0)
+    occ = ScanMaker(m, sc, unknown="occupied").scans_at(pose, rng, encode=False)[0]
+    none = ScanMaker(m, sc, unknown="no_return").scans_at(pose, rng, encode=False)[0]
+    assert occ[0] == pytest.approx(2.5, abs=0.01) and math.isinf(none[0])
+    np.testing.assert_array_equal(occ[1:], none[1:])
+    assert np.isfinite(none[1:]).all()
+    with pytest.raises(UsageError, match="unknown must be"):
+        SynthOptions(unknown="maybe")  # type: ignore[arg-type]

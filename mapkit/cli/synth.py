@@ -134,7 +134,11 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         help="minimum distance to walls (default %(default)s m)",
     )
     g.add_argument(
-        "--unknown", choices=["occupied", "free"], default="occupied", help="how rays treat unknown cells"
+        "--unknown",
+        choices=["occupied", "free", "no_return"],
+        default="occupied",
+        help="what a ray reaching an unknown cell measures: a return there (occupied), nothing there and "
+        "it goes on (free), or no return at all (no_return: what a real scanner saw while mapping)"
     )
     g.add_argument(
         "--region", metavar="X,Y;X,Y;...", help="sample only inside this polygon (map frame, metres)"

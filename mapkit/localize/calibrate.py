@@ -1,16 +1,19 @@
 """Calibrating the ``confident`` rule on synthetic scans of the map itself.
 
 At deployment there is no ground truth to tune a confidence threshold on, but the map is
-known. :func:`calibrate` samples poses in the map's reachable free space (uniform headings),
-simulates the scanner there with the exact raycaster and realistic trouble (range noise,
-dropped beams, people and boxes the map does not know), localizes them with the localizer
-as it will run, and picks the two thresholds of :class:`~mapkit.localize.decide.DecisionRule`
-(``confident_score``: the share of beams the best pose explains; ``confident_gap``: its lead
-over the runner-up) that flag the most scans while the flagged ones stay correct (within
-``success_xy_m`` and ``success_yaw_rad``) at ``target_precision`` or better. Among the
-threshold pairs that reach it the one with the largest coverage wins; ties go to the
-stricter pair. When no pair reaches it, the strictest pair that flags anything is taken
-and :attr:`Calibration.reached` is False: the caller says so.
+known. :func:`calibrate` samples poses in the map's reachable free space (uniform headings;
+``poses="drive"``: along the free space's skeleton facing along its corridors,
+:func:`mapkit.scans.drive_poses.sample_drive_poses`), simulates the scanner there (a beam
+that reaches an unknown cell returns nothing: nothing was measured there while mapping) with
+the exact raycaster and realistic trouble (range noise, dropped beams, people and boxes the
+map does not know), localizes them with the localizer as it will run, and picks the two
+thresholds of :class:`~mapkit.localize.decide.DecisionRule` (``confident_score``: the share
+of beams the best pose explains; ``confident_lead_z``: its lead over the runner-up beam by
+beam, :func:`mapkit.localize.decide.lead_z`) that flag the most scans while the flagged ones
+stay correct (within ``success_xy_m`` and ``success_yaw_rad``) at ``target_precision`` or
+better. Among the threshold pairs that reach it the one with the largest coverage wins; ties
+go to the stricter pair. When no pair reaches it, the strictest pair that flags anything is
+taken and :attr:`Calibration.reached` is False: the caller says so.
 
 The result is a small JSON file (:meth:`Calibration.save`), so a robot calibrates once per
 map and scanner and loads it at start-up.
@@ -57,6 +60,18 @@ class CalibrationOptions:
         seed: the same seed gives the same scans and thresholds.
         effects: sensor effects of the synthetic scans (noise, dropout, unmapped obstacles).
         clearance_m: the poses keep this far from walls (a robot's body).
+        unknown: what a synthetic beam reaching an unknown cell of the map measures
+            (:class:`~mapkit.scans.synth.ScanMaker`): ``"no_return"`` (default: nothing was
+            measured there while mapping, so the real scanner sees nothing there either) or
+            ``"occupied"`` (a return at the unknown cell).
+        feature: what the rule thresholds besides the score: ``"lead"`` (default, the lead over
+            the runner-up beam by beam, :func:`~mapkit.localize.decide.lead_z`) or ``"gap"``
+            (the score gap, the rule before issue 18; kept to compare with).
+        poses: ``"uniform"`` (default): uniform in the free space with uniform headings (a
+            robot picked up and put down anywhere); ``"drive"``: where robots drive
+            (:func:`~mapkit.scans.drive_poses.sample_drive_poses`), measured and not the
+            default: on Intel it made the rule stricter than the real drive needs (92 %
+            confident against 95 %, the same precision; ``docs/localization.md``).
         target_precision: the share of flagged scans that must be correct.
         success_xy_m, success_yaw_rad: what counts as correct.
     """
@@ -65,6 +80,9 @@ class CalibrationOptions:
     seed: int = 0
     effects: SensorEffects = field(default_factory=deployment_effects)
     clearance_m: float = 0.2
+    poses: str = "uniform"
+    unknown: str = "no_return"
+    feature: str = "lead"
     target_precision: float = 0.995
     success_xy_m: float = 0.25
     success_yaw_rad: float = math.radians(5.0)
@@ -73,6 +91,12 @@ class CalibrationOptions:
         n = self.n_scans
         if isinstance(n, bool) or not isinstance(n, int) or n < 20:
             raise UsageError(f"calibration needs at least 20 scans, got {n!r}")
+        if self.unknown not in ("no_return", "occupied"):
+            raise UsageError(f"calibration unknown must be 'no_return' or 'occupied', got {self.unknown!r}")
+        if self.feature not in ("lead", "gap"):
+            raise UsageError(f"calibration feature must be 'lead' or 'gap', got {self.feature!r}")
+        if self.poses not in ("drive", "uniform"):
+            raise UsageError(f"calibration poses must be 'drive' or 'uniform', got {self.poses!r}")
         if not 0.5 <= self.target_precision < 1.0:
             raise UsageError(f"target precision must lie in [0.5, 1), got {self.target_precision!r}")
 
@@ -173,36 +197,40 @@ def scanner_sha256(scanner: ScannerModel) -> str:
 
 def choose_thresholds(
     best: NDArray[np.float64],
-    gap: NDArray[np.float64],
+    lead: NDArray[np.float64],
     correct: NDArray[np.bool_],
     eligible: NDArray[np.bool_],
     target_precision: float,
 ) -> tuple[float, float, bool]:
-    """``(score, gap, reached)``: the pair of thresholds with the largest coverage at the precision;
-    of pairs that flag as many scans, the strictest (the largest score threshold, then gap).
+    """``(score, lead, reached)``: the pair of thresholds with the largest coverage at the
+    precision; of pairs that flag as many scans, the strictest (the largest score threshold,
+    then lead).
 
     Args:
         best: ``(N,)`` score of each scan's best pose (NaN: not localized).
-        gap: ``(N,)`` its lead over the runner-up.
+        lead: ``(N,)`` its lead over the runner-up (:func:`~mapkit.localize.decide.lead_z`;
+            ``inf`` without a runner-up; or the score gap).
         correct: ``(N,)`` whether the best pose is correct.
         eligible: ``(N,)`` scans the rule may flag at all (localized, not ambiguous).
         target_precision: the wanted share of correct among flagged.
     """
-    ok = eligible & np.isfinite(best) & np.isfinite(gap)
+    ok = eligible & np.isfinite(best) & ~np.isnan(lead)
     if not ok.any():
-        return 1.0, 1.0, False
+        return 1.0, float(np.nanmax(np.where(np.isfinite(lead), lead, np.nan), initial=1.0)), False
+    finite = lead[ok & np.isfinite(lead)]
     s_cands = np.unique(np.concatenate([[0.0], np.quantile(best[ok], np.linspace(0, 0.95, 40))]))
-    g_cands = np.unique(np.concatenate([[0.0], np.quantile(gap[ok], np.linspace(0, 0.95, 40))]))
+    q = np.quantile(finite, np.linspace(0, 0.95, 60)) if finite.size else np.zeros(0)
+    g_cands = np.unique(np.concatenate([[0.0], np.maximum(q, 0.0)]))
     best_pick: tuple[int, float, float] | None = None  # (covered, s, g)
     strictest: tuple[float, float] = (float(s_cands[-1]), float(g_cands[-1]))
     for s in s_cands:
         for g in g_cands:
-            flag = ok & (best >= s) & (gap >= g)
+            flag = ok & (best >= s) & (lead >= g)
             k = int(flag.sum())
             if k == 0:
                 continue
             # >=: the loops ascend, so of two pairs that flag as many scans the later, stricter
-            # one (a larger score threshold, then a larger gap) is kept, as the docstring says
+            # one (a larger score threshold, then a larger lead) is kept, as the docstring says
             if correct[flag].mean() >= target_precision and (best_pick is None or k >= best_pick[0]):
                 best_pick = (k, float(s), float(g))
     if best_pick is None:
@@ -218,6 +246,7 @@ def calibrate(
     progress: Callable[[int], None] | None = None,
 ) -> Calibration:
     """Calibrate ``loc``'s confident rule on synthetic scans of its own map (module docstring)."""
+    from mapkit.scans.drive_poses import sample_drive_poses
     from mapkit.scans.sampling import sample_poses
     from mapkit.scans.synth import ScanMaker, grid_sha256
 
@@ -226,8 +255,11 @@ def calibrate(
         return _calibrate_hybrid(loc, opts, workers, progress)
     m, scanner = loc.map, loc.scanner
     rng = np.random.default_rng(opts.seed)
-    poses = sample_poses(m, opts.n_scans, rng, clearance_m=opts.clearance_m, heading="uniform")
-    maker = ScanMaker(m, scanner, opts.effects, threads=1)
+    if opts.poses == "drive":
+        poses = sample_drive_poses(m, opts.n_scans, rng, clearance_m=opts.clearance_m)
+    else:
+        poses = sample_poses(m, opts.n_scans, rng, clearance_m=opts.clearance_m, heading="uniform")
+    maker = ScanMaker(m, scanner, opts.effects, threads=1, unknown=opts.unknown)  # type: ignore[arg-type]
     scans = maker.scans_at(scanner.laser_poses(poses), rng, encode=False)
     loose = loc.with_rule(loc.rule.with_confidence(0.0, 0.0))
     hyp = loose.localize_parallel(scans, workers=workers, progress=progress)
@@ -236,13 +268,15 @@ def calibrate(
     d_yaw = np.abs(wrap_angle(est[:, 2] - poses[:, 2]))
     correct = np.asarray((d_xy <= opts.success_xy_m) & (d_yaw <= opts.success_yaw_rad))  # NaN -> False
     best = hyp.scores[:, 0]
-    runner = np.nan_to_num(hyp.runner_up()[1], nan=0.0)
-    gap = best - runner
-    assert hyp.ambiguous is not None
+    assert hyp.ambiguous is not None and hyp.lead_z is not None
+    if opts.feature == "lead":
+        lead = hyp.lead_z
+    else:
+        lead = best - np.nan_to_num(hyp.runner_up()[1], nan=0.0)
     eligible = hyp.localized() & ~hyp.ambiguous
-    s, g, reached = choose_thresholds(best, gap, correct, eligible, opts.target_precision)
-    rule = loc.rule.with_confidence(s, g)
-    flag = eligible & (best >= s) & (gap >= g)
+    s, z, reached = choose_thresholds(best, lead, correct, eligible, opts.target_precision)
+    rule = loc.rule.with_confidence(s, 0.0, z) if opts.feature == "lead" else loc.rule.with_confidence(s, z)
+    flag = eligible & (best >= s) & (lead >= z)
     n_flag = int(flag.sum())
     return Calibration(
         rule=rule,

@@ -13,9 +13,17 @@ share of beams the map explains, :mod:`mapkit.localize.score`). This stage
    well as the best (score gap below ``ambiguity_gap``): the classic case is two identical
    rooms;
 4. flags it **confident** when the best is good enough and far enough ahead of the runner-up
-   to be trusted: ``score >= confident_score`` and ``score - runner_up >= confident_gap``.
+   to be trusted: ``score >= confident_score``, ``score - runner_up >= confident_gap`` and
+   ``lead_z >= confident_lead_z``. The **lead** (:func:`lead_z`) compares the two places beam
+   by beam: the mean of ``resp_best - resp_runner_up`` over the scan's beams in units of its
+   standard error. A runner-up that explains the scan almost as well, beam for beam (a
+   look-alike: the same corridor a door further on), has a small lead even where the two
+   scores differ by a few points, because the difference rests on a handful of beams;
+   clutter that both places fail to explain (people, open doors) lowers both scores alike
+   and cancels in the paired difference, which is why the lead transfers from synthetic
+   scans to real ones where the raw gap does not (measured: ``docs/localization.md``).
 
-The two ``confident_*`` thresholds come from a calibration on synthetic scans of the map
+The ``confident_*`` thresholds come from a calibration on synthetic scans of the map
 itself (:mod:`mapkit.localize.calibrate`): at deployment there is no ground truth to tune
 them on, but the map is known, and the thresholds that reach the wanted precision on scans
 simulated in it (with noise and unmapped obstacles) transfer to real scans of the same
@@ -30,12 +38,12 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from mapkit.errors import UsageError
 from mapkit.geometry import wrap_angle
 
-__all__ = ["Decision", "DecisionRule", "decide", "distinct", "reason_kind"]
+__all__ = ["Decision", "DecisionRule", "decide", "distinct", "lead_z", "reason_kind"]
 
 
 @dataclass(frozen=True)
@@ -49,6 +57,8 @@ class DecisionRule:
     ambiguity_gap: float = 0.03
     confident_score: float = 0.5
     confident_gap: float = 0.05
+    confident_lead_z: float = 0.0
+    """Smallest :func:`lead_z` of a confident fix (0: the lead is not looked at)."""
     calibrated: bool = False
     """True once :mod:`mapkit.localize.calibrate` has set the ``confident_*`` thresholds."""
 
@@ -63,9 +73,28 @@ class DecisionRule:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and 0.0 <= v <= 1.0):
                 raise UsageError(f"decision rule: {name} must lie in [0, 1], got {v!r}")
+        z = self.confident_lead_z
+        if not (isinstance(z, int | float) and math.isfinite(z) and z >= 0.0):
+            raise UsageError(f"decision rule: confident_lead_z must be a finite number >= 0, got {z!r}")
 
-    def with_confidence(self, score: float, gap: float) -> DecisionRule:
-        return replace(self, confident_score=float(score), confident_gap=float(gap), calibrated=True)
+    def with_confidence(self, score: float, gap: float, lead_z: float = 0.0) -> DecisionRule:
+        return replace(
+            self,
+            confident_score=float(score),
+            confident_gap=float(gap),
+            confident_lead_z=float(lead_z),
+            calibrated=True,
+        )
+
+    def confidence_text(self) -> str:
+        """The confident rule in words: ``"score >= 0.350, lead >= 2.48 standard errors"``
+        (and the score gap, where it is set)."""
+        parts = [f"score >= {self.confident_score:.3f}"]
+        if self.confident_gap > 0:
+            parts.append(f"gap over the runner-up >= {self.confident_gap:.3f}")
+        if self.confident_lead_z > 0:
+            parts.append(f"lead over the runner-up >= {self.confident_lead_z:.2f} standard errors")
+        return ", ".join(parts)
 
     def as_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -122,8 +151,35 @@ def distinct(poses: NDArray[np.float64], scores: NDArray[np.float64], rule: Deci
     return np.asarray(kept, dtype=np.intp)
 
 
+def lead_z(resp_best: ArrayLike, resp_runner_up: ArrayLike) -> float:
+    """How far the best place leads the runner-up, beam by beam, in standard errors.
+
+    Args:
+        resp_best, resp_runner_up: ``(B,)`` how well each beam is explained at the two poses
+            (:meth:`mapkit.localize.score.ScanScorer.responsibilities`, in ``[0, 1]``).
+
+    Returns:
+        ``mean(d) / (std(d) / sqrt(B))`` of ``d = resp_best - resp_runner_up`` (``std`` with
+        ``B - 1`` degrees of freedom); ``inf`` where every beam leads by the same positive
+        amount, ``0`` where none leads at all, ``-inf`` for the opposite.
+    """
+    d = np.asarray(resp_best, dtype=np.float64) - np.asarray(resp_runner_up, dtype=np.float64)
+    d = d[np.isfinite(d)]
+    if d.size < 2:
+        return math.nan
+    mean = float(d.mean())
+    se = float(d.std(ddof=1)) / math.sqrt(d.size)
+    if se <= 1e-12 * max(1.0, abs(mean)):
+        return math.inf if mean > 0 else (-math.inf if mean < 0 else 0.0)
+    return mean / se
+
+
 def decide(
-    poses: NDArray[np.float64], scores: NDArray[np.float64], n_returns: int, rule: DecisionRule
+    poses: NDArray[np.float64],
+    scores: NDArray[np.float64],
+    n_returns: int,
+    rule: DecisionRule,
+    lead: float = math.inf,
 ) -> Decision:
     """The decision for one scan from its refined, scored candidates (see the module docstring).
 
@@ -132,6 +188,8 @@ def decide(
         scores: ``(K,)`` their scores in ``[0, 1]``.
         n_returns: beams of the scan with a usable return.
         rule: the thresholds.
+        lead: :func:`lead_z` of the best over the runner-up (``inf``: no runner-up, or not
+            computed; NaN counts as no lead).
     """
     empty = np.zeros(0, dtype=np.intp)
     if n_returns < rule.min_returns:
@@ -147,7 +205,8 @@ def decide(
     runner = float(scores[order[1]]) if order.size > 1 else 0.0
     gap = best - runner
     ambiguous = order.size > 1 and gap < rule.ambiguity_gap
-    confident = (not ambiguous) and best >= rule.confident_score and gap >= rule.confident_gap
+    leads = bool(lead >= rule.confident_lead_z) if rule.confident_lead_z > 0 else True
+    confident = (not ambiguous) and best >= rule.confident_score and gap >= rule.confident_gap and leads
     return Decision(order, True, "", bool(ambiguous), bool(confident))
 
 

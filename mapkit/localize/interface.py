@@ -47,6 +47,9 @@ class Hypotheses:
             nearly as well as the best; ``None`` when not decided.
         reasons: ``(N,)`` why a scan was not localized (``""`` where it was); ``None`` when
             every scan gets a pose.
+        lead_z: ``(N,)`` how far the best leads the runner-up beam by beam, in standard
+            errors (:func:`mapkit.localize.decide.lead_z`; ``inf`` without a runner-up, NaN
+            where not localized); ``None`` when not computed.
     """
 
     poses: NDArray[np.float64]
@@ -56,6 +59,7 @@ class Hypotheses:
     confident: NDArray[np.bool_] | None = None
     ambiguous: NDArray[np.bool_] | None = None
     reasons: tuple[str, ...] | None = None
+    lead_z: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         p, s = np.asarray(self.poses), np.asarray(self.scores)
@@ -64,7 +68,7 @@ class Hypotheses:
         n = p.shape[0]
         if self.covariance is not None and np.shape(self.covariance) != (n, 3, 3):
             raise ValueError(f"covariance must be ({n}, 3, 3), got {np.shape(self.covariance)}")
-        for name in ("confident", "ambiguous"):
+        for name in ("confident", "ambiguous", "lead_z"):
             v = getattr(self, name)
             if v is not None and np.shape(v) != (n,):
                 raise ValueError(f"{name} must be ({n},), got {np.shape(v)}")

@@ -41,7 +41,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from mapkit.errors import MapkitError, UsageError
 from mapkit.geometry import se2_compose, se2_inverse
-from mapkit.localize.decide import DecisionRule, decide
+from mapkit.localize.decide import DecisionRule, decide, lead_z
 from mapkit.localize.interface import Hypotheses
 from mapkit.localize.refine import DEFAULT_LM_STAGES, LMField, Surface, prepare_lm, refine_lm
 from mapkit.localize.score import BeamModel, ScanScorer, no_return_mask
@@ -151,6 +151,8 @@ class ScanFix:
     reason: str
     ambiguous: bool
     confident: bool
+    lead_z: float = math.nan
+    """:func:`~mapkit.localize.decide.lead_z` of the best over the runner-up (``inf``: none)."""
 
 
 class CorrelativeProposer:
@@ -397,7 +399,7 @@ class MapLocalizer:
             if more.shape[0]:
                 second = self._refine_score_decide(ranges_m, pts, more)[1]
                 both = (np.concatenate(pair) for pair in zip(first, second, strict=True))
-                fix = self._decide_refined(pts.shape[0], *both, rule=self.fallback_rule)
+                fix = self._decide_refined(ranges_m, pts.shape[0], *both, rule=self.fallback_rule)
         return self._with_covariance(fix, pts)
 
     def _with_covariance(self, fix: ScanFix, pts: NDArray[np.float64]) -> ScanFix:
@@ -430,13 +432,13 @@ class MapLocalizer:
         ``(base poses (K, 3), scores (K,), laser poses (K, 3), covariances (K, 3, 3))``."""
         if cand.shape[0] == 0:
             empty = (np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3, 3)))
-            return self._decide_refined(pts.shape[0], *empty), empty
+            return self._decide_refined(ranges_m, pts.shape[0], *empty), empty
         ref = refine_lm(self.lm_field, pts, cand, min_points=1)  # covariance: the best's, in fix()
         T_map_laser = ref.T_map_laser
         T_map_base = se2_compose(T_map_laser, self._T_laser_base)
         scores = self.scorer.score(ranges_m[None, :], T_map_base[None])[0]
         refined = (T_map_base, scores, T_map_laser, self._bounded(ref.information, ref.covariance))
-        return self._decide_refined(pts.shape[0], *refined), refined
+        return self._decide_refined(ranges_m, pts.shape[0], *refined), refined
 
     def _bounded(self, info: NDArray[np.float64], cov: NDArray[np.float64]) -> NDArray[np.float64]:
         """Covariances ``(K, 3, 3)`` with a degenerate direction (a corridor whose ends are out of
@@ -455,6 +457,7 @@ class MapLocalizer:
 
     def _decide_refined(
         self,
+        ranges_m: NDArray[np.float64],
         n_returns: int,
         T_map_base: NDArray[np.float64],
         scores: NDArray[np.float64],
@@ -463,14 +466,23 @@ class MapLocalizer:
         *,
         rule: DecisionRule | None = None,
     ) -> ScanFix:
-        d = decide(T_map_base, scores, n_returns, rule or self.options.rule)
+        rule = rule or self.options.rule
+        d = decide(T_map_base, scores, n_returns, rule)
+        lead = math.inf
+        if d.localized and d.order.size > 1:  # the best against the runner-up, beam by beam
+            resp = self.scorer.responsibilities(ranges_m[None, :], T_map_base[d.order[:2]][None])[0]
+            lead = lead_z(resp[0], resp[1])
+            d = decide(T_map_base, scores, n_returns, rule, lead)
         order = d.order[: self.top_k]
         cov = np.full((3, 3), np.nan)
         if d.localized:
             b = int(order[0])
             cov = _covariance_of_base(cov_laser[b], T_map_laser[b], T_map_base[b]) + self._cov_floor
         sure = d.confident and _sure(cov)
-        return ScanFix(T_map_base[order], scores[order], cov, d.localized, d.reason, d.ambiguous, sure)
+        return ScanFix(
+            T_map_base[order], scores[order], cov, d.localized, d.reason, d.ambiguous, sure,
+            lead if d.localized else math.nan,
+        )  # fmt: skip
 
     def localize_fixes(
         self, ranges_m: NDArray[np.float64], yaw_rad: NDArray[np.float64] | None
@@ -513,17 +525,19 @@ class MapLocalizer:
         cov = np.full((n, 3, 3), np.nan)
         conf = np.zeros(n, dtype=bool)
         amb = np.zeros(n, dtype=bool)
+        lead = np.full(n, np.nan)
         reasons: list[str] = []
         for i, f in enumerate(items):
             if f.localized:
                 poses[i, : len(f.poses)] = f.poses
                 scores[i, : len(f.scores)] = f.scores
                 cov[i] = f.covariance
-            conf[i], amb[i] = f.confident, f.ambiguous
+            conf[i], amb[i], lead[i] = f.confident, f.ambiguous, f.lead_z
             reasons.append(f.reason)
         return Hypotheses(
-            poses, scores, True, covariance=cov, confident=conf, ambiguous=amb, reasons=tuple(reasons)
-        )
+            poses, scores, True, covariance=cov, confident=conf, ambiguous=amb, reasons=tuple(reasons),
+            lead_z=lead,
+        )  # fmt: skip
 
 
 _WORKER: MapLocalizer | None = None

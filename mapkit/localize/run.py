@@ -107,6 +107,7 @@ DECISION_COLUMNS: tuple[str, ...] = (
     "runner_up_y_m",
     "runner_up_yaw_rad",
     "runner_up_score",
+    "runner_up_lead_z",
     "cov_xx",
     "cov_xy",
     "cov_xyaw",
@@ -305,6 +306,7 @@ def poses_csv_text(stamps_ns: ArrayLike, hyp: Hypotheses) -> str:
     confident = hyp.confident if hyp.confident is not None else np.zeros(n, dtype=bool)
     ambiguous = hyp.ambiguous if hyp.ambiguous is not None else np.zeros(n, dtype=bool)
     localized = hyp.localized()
+    lead = hyp.lead_z if hyp.lead_z is not None else np.full(n, np.nan)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(POSES_CSV_COLUMNS)
@@ -317,6 +319,7 @@ def poses_csv_text(stamps_ns: ArrayLike, hyp: Hypotheses) -> str:
         has_runner = ok and bool(np.isfinite(runner[i]).all())
         row += [_num(float(v), ".6f") for v in runner[i]] if has_runner else ["", "", ""]
         row.append(_num(float(runner_score[i]), ".6f") if has_runner else "")
+        row.append(_num(float(lead[i]), ".3f") if has_runner else "")
         row += [_num(float(cov[i][a, b]), ".6e") if ok else "" for a, b in COVARIANCE_ENTRIES]
         row.append("" if ok else (hyp.reason(i) or "not localized"))
         w.writerow(row)
@@ -347,8 +350,8 @@ def _describe_calibration(cal: Calibration, source: str) -> str:
     )
     return (
         f"{cal.n_scans} synthetic scans of the map ({source}): {_pct(cal.coverage)} flagged confident at "
-        f"precision {_pct(cal.precision)} (target {_pct(cal.target_precision)}: {reached}); rule: score >= "
-        f"{cal.rule.confident_score:.3f}, lead over the runner-up >= {cal.rule.confident_gap:.3f}"
+        f"precision {_pct(cal.precision)} (target {_pct(cal.target_precision)}: {reached}); rule: "
+        f"{cal.rule.confidence_text()}"
     )
 
 
@@ -400,6 +403,7 @@ class PreparedLocalizer:
             "reached": cal.reached,
             "confident_score": cal.rule.confident_score,
             "confident_gap": cal.rule.confident_gap,
+            "confident_lead_z": cal.rule.confident_lead_z,
         }
 
 

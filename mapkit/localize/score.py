@@ -172,8 +172,16 @@ class ScanScorer:
             threads: raycaster threads (1 suits per-scan calls; ``None`` chooses).
 
         Returns:
-            ``(N, K)`` scores in ``[0, 1]`` (NaN where the pose is NaN).
+            ``(N, K)`` scores in ``[0, 1]`` (NaN where the pose is NaN): the mean over the
+            beams of :meth:`responsibilities`.
         """
+        return np.asarray(self.responsibilities(ranges_m, T_map_base, threads=threads).mean(axis=2))
+
+    def responsibilities(
+        self, ranges_m: ArrayLike, T_map_base: ArrayLike, *, threads: int | None = 1
+    ) -> NDArray[np.float64]:
+        """``(N, K, B)``: how well the map explains each beam of ``N`` scans at ``K`` poses each,
+        in ``[0, 1]`` (NaN where the pose is NaN); arguments as :meth:`score`."""
         z = np.asarray(ranges_m, dtype=np.float64)
         poses = np.asarray(T_map_base, dtype=np.float64)
         if z.ndim != 2 or z.shape[1] != self._angles.shape[0]:
@@ -181,7 +189,7 @@ class ScanScorer:
         if poses.ndim != 3 or poses.shape[0] != z.shape[0] or poses.shape[2] != 3:
             raise UsageError(f"poses must be ({z.shape[0]}, K, 3), got {poses.shape}")
         n, k = poses.shape[:2]
-        out = np.full((n, k), np.nan)
+        out = np.full((n, k, z.shape[1]), np.nan)
         ok = np.all(np.isfinite(poses), axis=2)
         if not ok.any():
             return out
@@ -197,7 +205,7 @@ class ScanScorer:
         )
         if self.through_walls:
             resp = np.maximum(resp, self._through_wall(measured, expected, poses[rows]))
-        out[rows] = resp.mean(axis=1)
+        out[rows] = resp
         return out
 
     def _through_wall(

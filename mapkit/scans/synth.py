@@ -61,7 +61,7 @@ class SynthOptions:
     heading: Literal["auto", "fixed", "uniform"] = "auto"  # auto: fixed for 360° scanners, else uniform
     fixed_yaw_rad: float = 0.0
     clearance_m: float = 0.2
-    unknown: Literal["occupied", "free"] = "occupied"
+    unknown: Literal["occupied", "free", "no_return"] = "occupied"
     sampling: Literal["uniform", "grid"] = "uniform"
     grid_step_m: float | None = None
     val_fraction: float = 0.2
@@ -80,8 +80,8 @@ class SynthOptions:
             raise UsageError(f"the split block size must be > 0 m, got {self.split_block_m}")
         if self.heading not in ("auto", "fixed", "uniform"):
             raise UsageError(f"heading must be auto, fixed or uniform, got {self.heading!r}")
-        if self.unknown not in ("occupied", "free"):
-            raise UsageError(f"unknown must be occupied or free, got {self.unknown!r}")
+        if self.unknown not in ("occupied", "free", "no_return"):
+            raise UsageError(f"unknown must be occupied, free or no_return, got {self.unknown!r}")
 
     def resolved_heading(self, scanner: ScannerModel) -> Literal["fixed", "uniform"]:
         if self.heading == "auto":
@@ -116,7 +116,11 @@ class ScanMaker:
         m: the map.
         scanner: the scanner model: beam angles, range limits, no-return encoding.
         effects: the sensor effects (default: none).
-        unknown: whether unknown cells block rays (see :class:`~mapkit.scans.raycast.Raycaster`).
+        unknown: what a ray that reaches an unknown cell measures: ``"occupied"``, a return
+            there; ``"free"``, it goes on (:class:`~mapkit.scans.raycast.Raycaster`);
+            ``"no_return"``, nothing: the map is unknown there because the mapping scans saw
+            nothing (too far, glass, a dark surface), so a real scanner would see nothing
+            either. A ray stopped by an unknown cell before any occupied one is a no return.
         threads: raycasting threads (``None``: :func:`mapkit.threads.choose_threads`).
     """
 
@@ -126,7 +130,7 @@ class ScanMaker:
         scanner: ScannerModel,
         effects: SensorEffects | None = None,
         *,
-        unknown: Literal["occupied", "free"] = "occupied",
+        unknown: Literal["occupied", "free", "no_return"] = "occupied",
         threads: int | None = None,
     ) -> None:
         self.map = m
@@ -134,7 +138,9 @@ class ScanMaker:
         self.effects = effects if effects is not None else SensorEffects()
         self.threads = threads
         self.angles_rad = scanner.angles_array()
-        self.caster = Raycaster(m, unknown=unknown)
+        self.unknown = unknown
+        self.caster = Raycaster(m, unknown="free" if unknown == "free" else "occupied")
+        self._through_unknown = Raycaster(m, unknown="free") if unknown == "no_return" else None
         self.cast_seconds = 0.0
         """Time spent raycasting so far (effects and encoding not included), seconds."""
 
@@ -157,6 +163,11 @@ class ScanMaker:
         sc = self.scanner
         tc = time.perf_counter()
         raw = self.caster.cast(T_map_laser, self.angles_rad, sc.range_max_m, threads=self.threads)
+        if self._through_unknown is not None:  # stopped by an unknown cell: no return
+            past = self._through_unknown.cast(
+                T_map_laser, self.angles_rad, sc.range_max_m, threads=self.threads
+            )
+            raw[raw < past] = np.inf
         self.cast_seconds += time.perf_counter() - tc
         if static_obstacles is not None:
             hit = obstacle_ranges(static_obstacles, T_map_laser, self.angles_rad)
