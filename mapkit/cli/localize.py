@@ -32,6 +32,8 @@ EXAMPLES = """examples:
   mapkit localize intel.mcap --map intel_clean.yaml --method hybrid --model intel_full.pt -o out/hybrid
   mapkit localize intel.mcap --map intel_clean.yaml --method retrieval -o out/retrieval  # nothing trained
   mapkit localize intel.mcap --map intel_clean.yaml --frame clean --initialpose all -o out/clean_frame
+  mapkit localize intel.mcap --map intel_clean.yaml --track -o out/tracked      # hypotheses across scans
+  mapkit localize robot_bag/ --map map_clean.yaml --track --motion odom --from 0.3 -o out/kidnapped
 """
 
 
@@ -60,6 +62,8 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         sensor_profile=args.sensor_profile,
         frame=args.frame,
         initialpose=args.initialpose,
+        track=args.track,
+        motion=args.motion,
     )
     map_path = given_or_recorded(args.map, ("clean_map",), "map", "mapkit localize BAG --map map_clean.yaml")
     out: Path = args.output if args.output is not None else default_output(args.bag)
@@ -127,6 +131,23 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         default="confident",
         help="which fixes initialpose.mcap holds: the confident ones, or every localized scan (an "
         "ambiguous one with a covariance that spans its hypotheses) (default %(default)s)",
+    )
+    g4 = p.add_argument_group("tracking (--track)")
+    g4.add_argument(
+        "--track",
+        action="store_true",
+        help="carry the hypotheses across the scans while the robot moves: poses.csv gains state "
+        "(searching, fixed, lost), track_score and the tracked pose; initialpose.mcap holds one pose "
+        "each time the state turns fixed; summary.json the time to the first fix. Starts cold at "
+        "--from, knowing nothing before",
+    )
+    g4.add_argument(
+        "--motion",
+        choices=["auto", "odom", "scan"],
+        default="auto",
+        help="with --track, the motion between scans: odom (the recording's nav_msgs/Odometry, or the "
+        "/tf chain odom -> base; refused without), scan (scan-to-scan matching), auto: odometry where "
+        "the recording has it, else scans (default %(default)s)",
     )
     g2 = p.add_argument_group("localizing")
     g2.add_argument(

@@ -117,6 +117,8 @@ DECISION_COLUMNS: tuple[str, ...] = (
 )
 #: Columns of poses.csv, in order.
 POSES_CSV_COLUMNS: tuple[str, ...] = ("stamp_ns", "x_m", "y_m", "yaw_rad", *DECISION_COLUMNS, "reason")
+#: What ``--track`` adds to poses.csv, after the single-scan columns.
+TRACK_CSV_COLUMNS: tuple[str, ...] = ("state", "track_score", "track_x_m", "track_y_m", "track_yaw_rad")
 
 #: Why a known-heading model is refused for ``--method net``.
 NET_REFUSAL = (
@@ -190,6 +192,12 @@ class LocalizeOptions:
         initialpose: which fixes ``initialpose.mcap`` holds: ``"confident"`` (default: AMCL
             must not lock onto a place the localizer is unsure of) or ``"all"`` (every
             localized scan; an ambiguous one with a covariance that spans its hypotheses).
+        track: also carry the hypotheses across the scans (:mod:`mapkit.localize.track`):
+            ``poses.csv`` gains ``state`` and ``track_score`` (and the tracked pose), and
+            ``initialpose.mcap`` holds one pose each time the state turns ``fixed``.
+        motion: with ``track``, where the motion between scans comes from: ``"odom"`` (the
+            recording's odometry: refused when it has none), ``"scan"`` (scan-to-scan
+            matching) or ``"auto"`` (odometry where the recording has it, else scans).
     """
 
     method: str = "correlative"
@@ -207,9 +215,17 @@ class LocalizeOptions:
     sensor_profile: Path | None = None
     frame: str = "auto"
     initialpose: str = "confident"
+    track: bool = False
+    motion: str = "auto"
 
     def __post_init__(self) -> None:
         from mapkit.localize.setup import ALL_METHODS, MAP_ONLY_METHODS
+        from mapkit.localize.track import MOTIONS
+
+        if self.motion not in MOTIONS:
+            raise UsageError(f"--motion must be one of {', '.join(MOTIONS)}, got {self.motion!r}")
+        if not isinstance(self.track, bool):
+            raise UsageError(f"track must be true or false, got {self.track!r}")
 
         if self.sensor_profile is not None and self.calibration is not None:
             raise UsageError(
@@ -290,11 +306,13 @@ def _num(v: float, spec: str) -> str:
     return format(v, spec) if math.isfinite(v) else ""
 
 
-def poses_csv_text(stamps_ns: ArrayLike, hyp: Hypotheses) -> str:
+def poses_csv_text(stamps_ns: ArrayLike, hyp: Hypotheses, track: Any | None = None) -> str:
     """poses.csv (:data:`POSES_CSV_COLUMNS`): one row per scan of ``hyp``, in its order.
 
     Booleans are ``true``/``false``; a value that does not exist (a scan not localized, no
-    runner-up) is an empty field; ``reason`` is empty for a localized scan.
+    runner-up) is an empty field; ``reason`` is empty for a localized scan. ``track`` (a
+    :class:`~mapkit.localize.track.TrackRun` of the same scans in the same order, the tracked
+    poses in the same frame) adds :data:`TRACK_CSV_COLUMNS`.
     """
     t = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
     if t.shape[0] != hyp.n:
@@ -309,7 +327,7 @@ def poses_csv_text(stamps_ns: ArrayLike, hyp: Hypotheses) -> str:
     lead = hyp.lead_z if hyp.lead_z is not None else np.full(n, np.nan)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(POSES_CSV_COLUMNS)
+    w.writerow(POSES_CSV_COLUMNS + (TRACK_CSV_COLUMNS if track is not None else ()))
     for i in range(n):
         ok = bool(localized[i])
         row = [str(int(t[i]))]
@@ -322,6 +340,9 @@ def poses_csv_text(stamps_ns: ArrayLike, hyp: Hypotheses) -> str:
         row.append(_num(float(lead[i]), ".3f") if has_runner else "")
         row += [_num(float(cov[i][a, b]), ".6e") if ok else "" for a, b in COVARIANCE_ENTRIES]
         row.append("" if ok else (hyp.reason(i) or "not localized"))
+        if track is not None:
+            row += [track.states[i], _num(float(track.track_score[i]), ".3f")]
+            row += [_num(float(v), ".6f") for v in track.poses[i]]
         w.writerow(row)
     return buf.getvalue()
 
@@ -568,6 +589,21 @@ def localize_recording(
             doc.get("real_scans"), str(opts.model), stamps, scans.ranges_m[picked],
             allow=opts.allow_trained_scans, warn=warn or say,
         )  # fmt: skip
+    odometry: NDArray[np.float64] | None = None
+    if opts.track and opts.motion in ("odom", "auto"):  # before the long work: refused in one line
+        from mapkit.recordings.trajectories import read_odometry
+
+        odo = read_odometry(bag_path, base_frame=base)
+        if odo is None and opts.motion == "odom":
+            raise UsageError(
+                f"--motion odom: {bag_path} has no odometry (no nav_msgs/Odometry topic, no /tf chain "
+                f"odom -> {base}); use --motion scan"
+            )
+        if odo is not None:
+            odometry = odo.at(stamps, ODOM_MAX_DT_NS)
+            say(f"motion   {odo.source}: {int(np.isfinite(odometry).all(axis=1).sum())} of {n} scans")
+    if opts.track and odometry is None:
+        say("motion   scan-to-scan matching (Open3D ICP between consecutive scans)")
     prepared = prepare_recording_localizer(
         bag_path, m, scanner, scans.topic, opts, progress=progress, info=say
     )
@@ -576,6 +612,9 @@ def localize_recording(
     t_prepare = time.perf_counter()
 
     hyp, loc_workers = prepared.localize(ranges, progress=progress)
+    track_run, track_cov = None, np.zeros((0, 3, 3))
+    if opts.track:
+        track_run, track_cov = _track(prepared.localizer, ranges, stamps, odometry, T_out_map, progress)
     t_localize = time.perf_counter()
     if T_out_map is not None:  # every pose written in the frame of the map the robot uses
         hyp = hyp.in_frame(T_out_map)
@@ -593,6 +632,10 @@ def localize_recording(
     if opts.initialpose == "confident":  # ... and, unless asked for all, confident
         pose_idx = pose_idx[hyp.confident[pose_idx]]
     pose_cov = initialpose_covariances(hyp, pose_idx, cal.rule.ambiguity_gap)
+    pose_out = hyp.best()[pose_idx]
+    if track_run is not None:  # --track: one /initialpose each time the state turns fixed
+        pose_idx = np.flatnonzero(track_run.fixed_now)
+        pose_out, pose_cov = track_run.poses[pose_idx], track_cov
     files = (POSES_CSV, POSES_TUM, INITIALPOSE_MCAP, CALIBRATION_JSON, SUMMARY_JSON)
     summary: dict[str, Any] = {
         "format": _SUMMARY_FORMAT,
@@ -631,17 +674,16 @@ def localize_recording(
             "not_localized_reasons": reasons,
         },
         "calibration": prepared.calibration_summary(),
+        "track": None if track_run is None else _track_summary(track_run, stamps),
         "timings": {},
         "options": {**opts.as_dict(), "force": force},
         "files": list(files),
     }
     with atomic_directory(out, force=force) as tmp:
-        (tmp / POSES_CSV).write_text(poses_csv_text(stamps, hyp), encoding="utf-8")
+        (tmp / POSES_CSV).write_text(poses_csv_text(stamps, hyp, track_run), encoding="utf-8")
         best = hyp.best()
         (tmp / POSES_TUM).write_text(tum_text(stamps[loc_idx], best[loc_idx]), encoding="utf-8")
-        write_initial_poses(
-            tmp / INITIALPOSE_MCAP, stamps[pose_idx], best[pose_idx], pose_cov, frame_id="map"
-        )
+        write_initial_poses(tmp / INITIALPOSE_MCAP, stamps[pose_idx], pose_out, pose_cov, frame_id="map")
         cal.save(tmp / CALIBRATION_JSON)
         t_end = time.perf_counter()
         summary["timings"] = {
@@ -656,6 +698,71 @@ def localize_recording(
         }
         (tmp / SUMMARY_JSON).write_text(json.dumps(json_safe(summary), indent=2) + "\n", encoding="utf-8")
     return LocalizeResult(out, files, summary, stamps, hyp, cal)
+
+
+#: Odometry is interpolated at a scan's stamp from samples at most this far from it.
+ODOM_MAX_DT_NS = 200_000_000
+
+
+def _track(
+    loc: MapLocalizer,
+    ranges: NDArray[np.float64],
+    stamps: NDArray[np.int64],
+    odometry: NDArray[np.float64] | None,
+    T_out_map: NDArray[np.float64] | None,
+    progress: bool,
+) -> tuple[Any, NDArray[np.float64]]:
+    """The tracker over the scans in time order (``--track``), its poses in the output frame,
+    and the covariance of each new fix (the refinement's at the tracked pose, rotated alike)."""
+    from dataclasses import replace
+
+    from tqdm import tqdm
+
+    from mapkit.geometry import se2_compose
+    from mapkit.localize.track import track_scans
+
+    order = np.argsort(stamps, kind="stable")
+    odo = None if odometry is None else odometry[order]
+    with tqdm(total=len(order), unit="scan", desc="track", disable=not progress, leave=False) as bar:
+        run = track_scans(loc, ranges[order], odometry=odo, progress=bar)
+    back = np.empty_like(order)
+    back[order] = np.arange(order.size)
+    run = replace(
+        run, states=tuple(run.states[i] for i in back), poses=run.poses[back],
+        track_score=run.track_score[back],
+        fixed_now=run.fixed_now[back], motion=run.motion[back],
+    )  # fmt: skip
+    T_bl = loc.scanner.T_base_laser.as_array()
+    covs = []
+    for i in np.flatnonzero(run.fixed_now):
+        fix = loc.fix(ranges[i], candidates=se2_compose(run.poses[i], T_bl)[None])
+        covs.append(fix.covariance if fix.localized else np.full((3, 3), np.nan))
+    cov = np.asarray(covs, dtype=np.float64).reshape(-1, 3, 3)
+    if T_out_map is not None:
+        ok = np.all(np.isfinite(run.poses), axis=1)
+        poses = run.poses.copy()
+        poses[ok] = se2_compose(T_out_map, run.poses[ok])
+        c, s_ = math.cos(float(T_out_map[2])), math.sin(float(T_out_map[2]))
+        A = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+        run, cov = replace(run, poses=poses), A @ cov @ A.T
+    return run, cov
+
+
+def _track_summary(run: Any, stamps: NDArray[np.int64]) -> dict[str, Any]:
+    """summary.json's ``track``: the motion used, the time to the first fix, the states."""
+    order = np.argsort(stamps, kind="stable")
+    states = [run.states[i] for i in order]
+    from dataclasses import replace
+
+    timeline = replace(run, fixed_now=run.fixed_now[order], motion=run.motion[order])
+    first = timeline.first_fix(stamps[order])
+    return {
+        "motion": run.motion_source,
+        "first_fix": first,
+        "fixes": int(run.fixed_now.sum()),
+        "lost": int(sum(s == "lost" for s in states)),
+        "states": {k: int(sum(s == k for s in states)) for k in ("searching", "fixed", "lost")},
+    }
 
 
 def output_frame(m: OccupancyMap, map_path: Path, choice: str) -> tuple[str, NDArray[np.float64] | None]:
@@ -730,6 +837,19 @@ def format_summary(summary: dict[str, Any], out_dir: Path | None = None) -> str:
         f"(localizing {t['localize_ms_per_scan']:.1f} ms per scan on {t['workers']} "
         f"worker{'s' if t['workers'] != 1 else ''})",
     ]
+    tr = summary.get("track")
+    if tr is not None:
+        f = tr["first_fix"]
+        when = (
+            f"first fix at scan {f['scans']} ({f['seconds']:.1f} s, {f['metres']:.1f} m driven)"
+            if f["scan"] is not None
+            else "never fixed"
+        )
+        st = tr["states"]
+        lines.append(
+            f"track    motion {tr['motion']}: {when}; {st['fixed']} scans fixed, {st['searching']} "
+            f"searching, {tr['lost']} lost; {tr['fixes']} /initialpose"
+        )
     if out_dir is not None:
         lines.append(f"wrote    {out_dir}/ ({', '.join(summary['files'])})")
     return "\n".join(lines)

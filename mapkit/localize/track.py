@@ -8,7 +8,7 @@ the robot may be), and for every new scan
 
 1. **predicts** each track by the motion since the previous scan (``T_map_base * u``, ``u``
    the base's relative motion: from odometry, or :func:`scan_motion`, scan-to-scan matching
-   with Open3D's ICP; ``None``: unknown, a wide gate);
+   with the localizer's correlative search; ``None``: unknown, a wide gate);
 2. **refines and scores** the predictions together with the scan's own proposals (the global
    search or the network, whatever the localizer proposes) through the localizer's refine and
    score stages;
@@ -44,7 +44,10 @@ from mapkit.geometry import se2_compose, se2_inverse, wrap_angle
 from mapkit.localize.decide import lead_z
 from mapkit.localize.pipeline import MapLocalizer
 
-__all__ = ["STATES", "Track", "TrackStep", "Tracker", "TrackerOptions", "scan_motion"]
+__all__ = [
+    "MOTIONS", "STATES", "Track", "TrackRun", "TrackStep", "Tracker", "TrackerOptions", "icp_motion",
+    "odometry_motion", "relative_motion", "scan_motion", "track_scans",
+]  # fmt: skip
 
 State = Literal["searching", "fixed", "lost"]
 #: The states a scan gets, as written in ``poses.csv``'s ``state`` column.
@@ -62,6 +65,8 @@ class TrackerOptions:
         gate_m: a track continues with a candidate this far (m) from its prediction, plus
             ``gate_per_m`` of the distance the motion moved it (odometry drifts with distance).
         gate_yaw_rad: ... and this much of heading.
+        scan_gate_m: the gate when the motion comes from scan-to-scan matching, whose rare
+            mistakes slide a scan a metre along a corridor (odometry's are small and smooth).
         unknown_gate_m: the gate when the motion is unknown (``None``).
         max_tracks: tracks kept (the best by evidence).
         lost_after: scans in a row a fixed track must fail before ``lost``.
@@ -70,12 +75,13 @@ class TrackerOptions:
     gate_m: float = 0.5
     gate_per_m: float = 0.3
     gate_yaw_rad: float = math.radians(30.0)
+    scan_gate_m: float = 1.5
     unknown_gate_m: float = 2.0
     max_tracks: int = 16
     lost_after: int = 2
 
     def __post_init__(self) -> None:
-        for name in ("gate_m", "gate_per_m", "gate_yaw_rad", "unknown_gate_m"):
+        for name in ("gate_m", "gate_per_m", "gate_yaw_rad", "scan_gate_m", "unknown_gate_m"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise UsageError(f"tracker: {name} must be a finite number >= 0, got {v!r}")
@@ -136,9 +142,12 @@ class Tracker:
     _best_id: int | None = None
     _fixed: Track | None = None
 
-    def step(self, ranges_m: ArrayLike, motion: ArrayLike | None = None) -> TrackStep:
+    def step(
+        self, ranges_m: ArrayLike, motion: ArrayLike | None = None, *, from_scans: bool = False
+    ) -> TrackStep:
         """Take one scan ``(B,)`` and the base's relative motion ``u`` ``(3,)`` since the previous
-        scan (``T_prev_now``; ``None``: unknown)."""
+        scan (``T_prev_now``; ``None``: unknown; ``from_scans``: it came from scan-to-scan
+        matching, gated by ``scan_gate_m``)."""
         loc, o = self.loc, self.options
         r = np.asarray(ranges_m, dtype=np.float64).reshape(-1)
         u = None if motion is None else np.asarray(motion, dtype=np.float64).reshape(3)
@@ -150,14 +159,12 @@ class Tracker:
             return self._result(self.state, self._fixed, fixed_now=False)
         preds = [se2_compose(t.pose, u) if u is not None else t.pose.copy() for t in self.tracks]
         gate = o.unknown_gate_m if u is None else o.gate_m + o.gate_per_m * float(np.hypot(u[0], u[1]))
+        if u is not None and from_scans:
+            gate = max(gate, o.scan_gate_m)
         from mapkit.localize.correlative import TooFewPoints
 
-        f = self._fixed
-        healthy = (
-            self.state == "fixed" and self._fails == 0 and f is not None and f.score >= rule.confident_score
-        )
-        try:  # a healthy fix needs no global search: its prediction is refined, rivals kept
-            proposals = np.zeros((0, 3)) if healthy else loc.proposer.propose(pts, None, r)
+        try:  # the scan's own proposals every scan: rivals of a fix, and the way back after a slip
+            proposals = loc.proposer.propose(pts, None, r)
         except TooFewPoints:
             proposals = np.zeros((0, 3))
         T_bl = loc.scanner.T_base_laser.as_array()
@@ -280,7 +287,56 @@ def _same_place(a: NDArray[np.float64], b: NDArray[np.float64], radius_m: float,
     return bool(math.hypot(a[0] - b[0], a[1] - b[1]) <= radius_m and abs(wrap_angle(a[2] - b[2])) <= yaw_rad)
 
 
+#: Scan-to-scan matching: the grid the previous scan is drawn into, and how far (m) the laser may
+#: have moved between two scans.
+_MOTION_RES_M = 0.05
+_MOTION_REACH_M = 1.5
+
+
 def scan_motion(
+    prev_xy_m: ArrayLike,
+    now_xy_m: ArrayLike,
+    *,
+    max_step_m: float = _MOTION_REACH_M,
+    min_score: float = 0.5,
+) -> NDArray[np.float64] | None:
+    """The laser's motion ``T_prev_now`` ``(3,)`` from two scans' endpoints in the laser frame
+    (``(N, 2)`` and ``(M, 2)``, metres): the previous scan's endpoints are drawn into a
+    5 cm grid, and the correlative branch-and-bound search of the localizer
+    (:func:`mapkit.localize.correlative.match_bnb`, every heading, positions within
+    ``max_step_m`` of the previous pose) places the new scan in it. ``None`` when even the
+    best placement explains less than ``min_score`` of the new points (the likelihood
+    field's mean), or either scan has fewer than 10 points. Large turns between scans (a
+    robot spinning at 200°/s, one scan a second) are no harder than small ones."""
+    from mapkit.localize.correlative import SearchParams, TooFewPoints, build_search_map, match_bnb
+
+    a = np.asarray(prev_xy_m, dtype=np.float64).reshape(-1, 2)
+    b = np.asarray(now_xy_m, dtype=np.float64).reshape(-1, 2)
+    a, b = a[np.all(np.isfinite(a), axis=1)], b[np.all(np.isfinite(b), axis=1)]
+    if a.shape[0] < 10 or b.shape[0] < 10:
+        return None
+    res = _MOTION_RES_M
+    lo = np.minimum(a.min(axis=0), -max_step_m) - 0.5
+    hi = np.maximum(a.max(axis=0), max_step_m) + 0.5
+    w, h = (np.ceil((hi - lo) / res)).astype(int) + 1
+    occ = np.zeros((h, w), dtype=bool)
+    ij = np.floor((a - lo) / res).astype(int)
+    occ[ij[:, 1], ij[:, 0]] = True  # row 0 at the bottom (row0_is_top=False)
+    cy, cx = np.mgrid[0:h, 0:w]
+    near = np.hypot((cx + 0.5) * res + lo[0], (cy + 0.5) * res + lo[1]) <= max_step_m
+    params = SearchParams(search_resolution_m=res, voxel_m=0.1, top_k=1, min_relative_score=0.0)
+    smap = build_search_map(occ, near, res, (float(lo[0]), float(lo[1])), params, row0_is_top=False)
+    try:
+        found = match_bnb(smap, b, params)
+    except (TooFewPoints, ValueError):
+        return None
+    if found.poses_xyyaw.shape[0] == 0 or float(found.scores[0]) < min_score:
+        return None
+    x, y, yaw = (float(v) for v in found.poses_xyyaw[0])
+    return np.array([x, y, float(wrap_angle(yaw))])
+
+
+def icp_motion(
     prev_xy_m: ArrayLike,
     now_xy_m: ArrayLike,
     *,
@@ -288,8 +344,10 @@ def scan_motion(
     min_fitness: float = 0.5,
     guess: ArrayLike | None = None,
 ) -> NDArray[np.float64] | None:
-    """The base's motion ``T_prev_now`` ``(3,)`` from two scans' endpoints in the base frame
-    (``(N, 2)`` and ``(M, 2)``, metres), by Open3D's point-to-point ICP (2D points at z = 0,
+    """Open3D's point-to-point ICP for ``T_prev_now`` ``(3,)`` between two scans' endpoints
+    (``(N, 2)`` and ``(M, 2)``, metres; measured against :func:`scan_motion` on Intel: it
+    needs a start within a few degrees, and the recordings turn 24° between scans at the
+    median, so it is not the default) (2D points at z = 0,
     the answer's rotation taken about z); ``None`` when the match is poor (fewer than
     ``min_fitness`` of the new points within ``max_correspondence_m`` of an old one).
     ``guess``: a starting ``T_prev_now`` (default: not moved)."""
@@ -322,3 +380,102 @@ def scan_motion(
 def relative_motion(T_a: ArrayLike, T_b: ArrayLike) -> NDArray[np.float64]:
     """``T_a^-1 * T_b`` ``(..., 3)``: the motion from pose ``a`` to pose ``b`` in ``a``'s frame."""
     return np.asarray(se2_compose(se2_inverse(np.asarray(T_a, dtype=np.float64)), T_b))
+
+
+MOTIONS = ("auto", "odom", "scan")
+"""``--motion``: odometry, scan-to-scan matching, or odometry where the recording has it."""
+
+
+@dataclass(frozen=True, eq=False)
+class TrackRun:
+    """The tracker over a recording, one entry per scan (``N`` scans, in time order).
+
+    Attributes:
+        states: ``N`` states (:data:`STATES`).
+        poses: ``(N, 3)`` the best track's base pose (NaN: no track).
+        track_score: ``(N,)`` the best track's evidence, standard errors.
+        fixed_now: ``(N,)`` the scans where the state turned ``fixed``.
+        motion: ``(N, 3)`` the base's motion since the previous scan (NaN: unknown).
+        motion_source: ``"odom"`` or ``"scan"``.
+    """
+
+    states: tuple[str, ...]
+    poses: NDArray[np.float64]
+    track_score: NDArray[np.float64]
+    fixed_now: NDArray[np.bool_]
+    motion: NDArray[np.float64]
+    motion_source: str
+
+    def first_fix(self, stamps_ns: ArrayLike) -> dict[str, float | int | None]:
+        """Time to the first ``fixed`` state: scans, seconds and metres driven (by the motion,
+        unknown steps not counted) from the first scan; ``None`` values when never fixed."""
+        t = np.asarray(stamps_ns, dtype=np.int64)
+        idx = np.flatnonzero(self.fixed_now)
+        if idx.size == 0:
+            return {"scan": None, "scans": None, "seconds": None, "metres": None}
+        k = int(idx[0])
+        step = np.hypot(self.motion[1 : k + 1, 0], self.motion[1 : k + 1, 1])
+        return {
+            "scan": k,
+            "scans": k + 1,
+            "seconds": float((t[k] - t[0]) / 1e9),
+            "metres": float(np.nansum(step)),
+        }
+
+
+def odometry_motion(T_odom_base: ArrayLike) -> NDArray[np.float64]:
+    """``(N, 3)`` motions ``T_prev_now`` from odometry poses ``(N, 3)`` at the scans (row 0 and
+    rows next to a NaN pose: NaN)."""
+    p = np.asarray(T_odom_base, dtype=np.float64).reshape(-1, 3)
+    out = np.full_like(p, np.nan)
+    if p.shape[0] > 1:
+        ok = np.all(np.isfinite(p[:-1]), axis=1) & np.all(np.isfinite(p[1:]), axis=1)
+        if ok.any():
+            out[1:][ok] = relative_motion(p[:-1][ok], p[1:][ok])
+    return out
+
+
+def track_scans(
+    loc: MapLocalizer,
+    ranges_m: ArrayLike,
+    *,
+    odometry: ArrayLike | None = None,
+    options: TrackerOptions | None = None,
+    progress: object | None = None,
+) -> TrackRun:
+    """Run the :class:`Tracker` over scans ``(N, B)`` in time order from a cold start.
+
+    ``odometry``: ``(N, 3)`` ``T_odom_base`` at the scans (NaN where unknown); ``None``:
+    scan-to-scan matching (:func:`scan_motion`, seeded with the previous step's motion).
+    ``progress``: a tqdm bar (updated once per scan) or ``None``.
+    """
+    r = np.asarray(ranges_m, dtype=np.float64)
+    n = int(r.shape[0])
+    tr = Tracker(loc, options or TrackerOptions())
+    states: list[str] = []
+    poses = np.full((n, 3), np.nan)
+    score = np.full(n, np.nan)
+    fixed_now = np.zeros(n, dtype=bool)
+    motion = np.full((n, 3), np.nan)
+    if odometry is not None:
+        motion = odometry_motion(odometry)
+        source = "odom"
+    else:
+        source = "scan"
+        T_bl = loc.scanner.T_base_laser.as_array()
+        prev: NDArray[np.float64] | None = None
+        for i in range(n):
+            pts = loc.endpoints(r[i])
+            if prev is not None:
+                u_laser = scan_motion(prev, pts)
+                if u_laser is not None:  # the laser's motion, seen from the base
+                    motion[i] = se2_compose(se2_compose(T_bl, u_laser), se2_inverse(T_bl))
+            prev = pts
+    for i in range(n):
+        u = motion[i] if np.all(np.isfinite(motion[i])) else None
+        st = tr.step(r[i], u, from_scans=source == "scan")
+        states.append(st.state)
+        poses[i], score[i], fixed_now[i] = st.pose, st.evidence, st.fixed_now
+        if progress is not None:
+            progress.update(1)  # type: ignore[attr-defined]
+    return TrackRun(tuple(states), poses, score, fixed_now, motion, source)

@@ -70,6 +70,7 @@ __all__ = [
     "Trajectory2D",
     "read_ground_truth",
     "read_map_frame",
+    "read_odometry",
     "read_pose_topic",
     "read_tf_trajectory",
 ]
@@ -285,6 +286,57 @@ def read_pose_topic(
         target,
         f"{topic} ({msgtype}) in {frame}: pose of {body} ({why}){mount_note}{stamp_note}{note}",
     )
+
+
+# -- odometry ---------------------------------------------------------------------------------------
+
+#: The frame odometry is given in (REP 105), and the topic it is usually published on.
+ODOM_FRAME = "odom"
+ODOM_TOPIC = "/odom"
+
+
+def read_odometry(
+    path: str | os.PathLike[str], *, base_frame: str = "base_link", topic: str | None = None
+) -> Trajectory2D | None:
+    """The robot's odometry in a recording, ``T_odom_base`` over time; ``None`` when it has none.
+
+    From a ``nav_msgs/Odometry`` topic (``topic``; default ``/odom``, else the only Odometry
+    topic), else from the ``/tf`` chain ``odom -> base_frame``. A ``/tf`` that carries
+    ``map -> laser`` (ground truth) is never taken: only a chain from ``odom``.
+
+    Raises:
+        BagError: an unreadable bag, a ``topic`` that is not Odometry, or odometry whose
+            stamps do not increase (one line).
+    """
+    p = Path(path).expanduser()
+    with open_bag(p) as reader:
+        odo = {c.topic for c in reader.connections if c.msgtype == "nav_msgs/msg/Odometry"}
+        if topic is not None and topic not in odo:
+            raise BagError(f"--odom-topic {topic}: not a nav_msgs/Odometry topic of {p}")
+        name = topic or (ODOM_TOPIC if ODOM_TOPIC in odo else (next(iter(odo)) if len(odo) == 1 else None))
+        if name is not None:
+            conns = [c for c in reader.connections if c.topic == name]
+            stamps: list[int] = []
+            poses: list[list[float]] = []
+            for _c, _t, msg in decoded_messages(reader, p, conns):
+                position, q = _pose_of(msg, "pose.pose")
+                stamps.append(header_stamp_ns(msg.header.stamp))
+                yaw = math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y**2 + q.z**2))
+                poses.append([float(position.x), float(position.y), yaw])
+            t = np.asarray(stamps, dtype=np.int64)
+            if t.size == 0:
+                return None
+            if t.size > 1 and not bool(np.all(np.diff(t) > 0)):
+                k = int(np.flatnonzero(np.diff(t) <= 0)[0])
+                raise BagError(
+                    f"odometry {name} in {p} is not monotonic in time: message {k + 1} is stamped "
+                    f"{(t[k + 1] - t[k]) / 1e9:+.3f} s after the one before"
+                )
+            return Trajectory2D(t, np.asarray(poses), ODOM_FRAME, base_frame, f"{name} (nav_msgs/Odometry)")
+    try:
+        return read_tf_trajectory(p, ODOM_FRAME, base_frame)
+    except (BagError, UsageError):
+        return None
 
 
 # -- /tf chains -------------------------------------------------------------------------------------
