@@ -69,7 +69,7 @@ class PoseTopic:
     """A pose topic: ``poses`` are ``(stamp_ns, x, y, yaw)`` of ``child_frame_id`` in ``frame_id``.
 
     ``child_frame_id`` is written only by the types that have one (Odometry, TransformStamped).
-    Log times equal the stamps.
+    Log times equal the stamps unless ``log_times`` gives them.
     """
 
     topic: str = "/ground_truth"
@@ -77,6 +77,7 @@ class PoseTopic:
     frame_id: str = "map"
     child_frame_id: str = "base_link"
     poses: tuple[tuple[int, float, float, float], ...] = ()
+    log_times: tuple[int, ...] | None = None  # when given: the log times (a late recorder), not the stamps
 
     @property
     def msgtype(self) -> str:
@@ -210,9 +211,10 @@ def _records(
             t = T0_NS + 5 + j + k * SCAN_PERIOD_NS
             rec.append((spec.topic, "sensor_msgs/msg/LaserScan", t, m.scan(spec, k, t)))
     for pose_spec in poses:
-        for stamp, x, y, yaw in pose_spec.poses:
+        for k, (stamp, x, y, yaw) in enumerate(pose_spec.poses):
             msg = m.pose_message(pose_spec, stamp, x, y, yaw)
-            rec.append((pose_spec.topic, pose_spec.msgtype, stamp, msg))
+            log = pose_spec.log_times[k] if pose_spec.log_times is not None else stamp
+            rec.append((pose_spec.topic, pose_spec.msgtype, log, msg))
     rec.sort(key=lambda r: r[2])
     return rec
 

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import csv
 import itertools
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from mapkit.errors import UsageError
-from mapkit.geometry import Pose2D, se2_compose, se2_inverse
+from mapkit.geometry import Pose2D, se2_compose, se2_inverse, wrap_angle
 from mapkit.localize.pipeline import LocalizerOptions, MapLocalizer
 from mapkit.localize.track import Tracker, TrackerOptions, relative_motion, scan_motion
 from mapkit.occupancy.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap
@@ -149,3 +152,97 @@ def test_bad_tracker_options_are_refused() -> None:
         TrackerOptions(gate_m=-1.0)
     with pytest.raises(UsageError, match="lost_after"):
         TrackerOptions(lost_after=0)
+
+
+# -------------------------------------------------------------- recordings and the command
+
+
+def _recording(tmp: Path, *, tf_parent: str | None) -> tuple[Path, Path, np.ndarray]:
+    """The twin-room drive as a recording (``tf_parent="odom"``: perfect odometry on /tf)."""
+    from mapkit.occupancy.occmap import save_map
+    from mapkit.recordings.writer import RecordingFrames, write_recording
+
+    m = twin_rooms_and_corridor()
+    map_yaml = save_map(m, tmp / "twins.yaml", force=True)[0]
+    poses = _drive([(117, 30), (117.5, 58), (117.5, 75), (60, 75)])
+    scans = _scans(m, poses, seed=11).astype(np.float32)
+    stamps = 1_700_000_000_000_000_000 + np.arange(len(poses), dtype=np.int64) * 500_000_000
+    bag = write_recording(
+        tmp / f"drive_{tf_parent}.mcap", stamp_ns=stamps, ranges_m=SCANNER.encode_no_return(scans),
+        T_map_base=poses, scanner=SCANNER, frames=RecordingFrames(tf_parent=tf_parent), ground_truth_map=m,
+    )  # fmt: skip
+    return bag, map_yaml, poses
+
+
+FAST = ["--calibration-scans", "40", "--threads", "1", "--quiet"]
+
+
+@pytest.mark.parametrize("motion", ["odom", "scan"])
+def test_localize_track_writes_states_and_one_initialpose_per_fix(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], motion: str
+) -> None:
+    from mapkit.cli import main
+    from mapkit.localize.run import POSES_CSV_COLUMNS, TRACK_CSV_COLUMNS
+
+    bag, map_yaml, poses = _recording(tmp_path, tf_parent="odom")
+    out = tmp_path / f"out_{motion}"
+    args = ["localize", str(bag), "--map", str(map_yaml), "--track", "--motion", motion, "-o", str(out)]
+    assert main([*args, *FAST]) == 0
+    text = capsys.readouterr().out
+    assert "track    motion " + motion in text and "first fix at scan" in text, text
+    rows = list(csv.DictReader((out / "poses.csv").open()))
+    assert tuple(rows[0].keys()) == POSES_CSV_COLUMNS + TRACK_CSV_COLUMNS
+    states = [r["state"] for r in rows]
+    assert set(states) <= {"searching", "fixed", "lost"} and "fixed" in states
+    for r, gt in zip(rows, poses, strict=True):
+        if r["state"] == "fixed":
+            assert math.hypot(float(r["track_x_m"]) - gt[0], float(r["track_y_m"]) - gt[1]) < 0.25
+    s = json.loads((out / "summary.json").read_text())
+    tr = s["track"]
+    assert tr["motion"] == motion and tr["first_fix"]["scans"] == states.index("fixed") + 1
+    assert tr["fixes"] == s["counts"]["initialposes"] >= 1  # /initialpose once per fix, not per scan
+
+
+def test_odometry_is_read_from_tf_and_from_an_odometry_topic_and_checked(tmp_path: Path) -> None:
+    from mapkit.recordings.bagfile import BagError
+    from mapkit.recordings.trajectories import read_odometry
+    from tests.bagutil import PoseTopic, ScanSpec, write_bag
+
+    bag, _, poses = _recording(tmp_path, tf_parent="odom")
+    odo = read_odometry(bag)
+    assert odo is not None and len(odo) == len(poses)
+    np.testing.assert_allclose(odo.xy_yaw[:, :2], poses[:, :2], atol=1e-6)
+    assert np.abs(wrap_angle(odo.xy_yaw[:, 2] - poses[:, 2])).max() < 1e-6
+    plain, _, _ = _recording(tmp_path, tf_parent=None)  # map -> base_link on /tf: ground truth, not odometry
+    assert read_odometry(plain) is None
+    t0 = 1_700_000_000_000_000_000
+    topic = PoseTopic(
+        "/odom", "Odometry", "odom", "base_link", tuple((t0 + k * 10**8, 0.1 * k, 0.0, 0.0) for k in range(5))
+    )
+    ok = write_bag(tmp_path / "odom.mcap", "mcap", scans=(ScanSpec(),), poses=(topic,))
+    odo = read_odometry(ok)
+    assert odo is not None and np.allclose(odo.xy_yaw[:, 0], 0.1 * np.arange(5))
+    logs = tuple(t0 + k * 10**8 for k in range(5))  # logged in order, the 2nd stamped before the 1st
+    shuffled = PoseTopic(
+        "/odom", "Odometry", "odom", "base_link", (topic.poses[1], topic.poses[0], *topic.poses[2:]), logs
+    )
+    bad = write_bag(tmp_path / "odom_back.mcap", "mcap", scans=(ScanSpec(),), poses=(shuffled,))
+    with pytest.raises(BagError, match="not monotonic in time"):
+        read_odometry(bad)
+
+
+def test_motion_odom_without_odometry_is_one_line_and_writes_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from mapkit.cli import main
+
+    bag, map_yaml, _ = _recording(tmp_path, tf_parent=None)
+    out = tmp_path / "never"
+    args = ["localize", str(bag), "--map", str(map_yaml), "--track", "--motion", "odom", "-o", str(out)]
+    assert main([*args, *FAST]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--motion odom" in err and "has no odometry" in err, err
+    assert not out.exists()
+    with pytest.raises(SystemExit) as e:
+        main(["localize", str(bag), "--map", str(map_yaml), "--motion", "fast", *FAST])
+    assert e.value.code == 2 and "invalid choice" in capsys.readouterr().err
