@@ -23,9 +23,11 @@ the robot may be), and for every new scan
    is ``fixed`` once that evidence reaches the single-scan rule's calibrated lead threshold
    (``confident_lead_z``) and the scan scores at least ``confident_score``: the same
    calibration as the single-scan ``confident`` flag, with evidence from several scans. A
-   fixed track that stops explaining the scans (its score under the rule's ``min_score``, or
-   another track leading it by the threshold) for ``lost_after`` scans in a row is ``lost``
-   (kidnapped, or the map changed); the tracker then searches again from the scans alone.
+   scan on which the fixed track fails (its score under the rule's ``min_score``, or another
+   track scoring more than ``ambiguity_gap`` above it, or the track gone) is said as
+   ``searching`` (a ``fixed`` scan is one the fix explains best); ``lost_after`` such scans in
+   a row make it ``lost`` (kidnapped, or the map changed), and the tracker searches again
+   from the scans alone.
 
 The tracker starts cold (``searching``) wherever it is started, knowing nothing before.
 """
@@ -46,7 +48,7 @@ from mapkit.localize.pipeline import MapLocalizer
 
 __all__ = [
     "MOTIONS", "STATES", "Track", "TrackRun", "TrackStep", "Tracker", "TrackerOptions", "icp_motion",
-    "odometry_motion", "relative_motion", "scan_motion", "track_scans",
+    "odometry_motion", "relative_motion", "scan_motion", "scan_motions", "track_scans",
 ]  # fmt: skip
 
 State = Literal["searching", "fixed", "lost"]
@@ -242,17 +244,20 @@ class Tracker:
             f = self._fixed
             alive = f is not None and any(t is f for t in live)
             failing = not alive
+            rival: Track | None = None
             if alive:
                 assert f is not None
                 failing = f.score < rule.min_score
                 rivals = [t for t in live if t is not f and t.score >= f.score + rule.ambiguity_gap]
-                if rivals and not failing:
-                    failing = self._lead(r, max(rivals, key=lambda t: t.score), f) >= self._threshold()
+                if rivals:  # another place explains this scan clearly better: not sure now
+                    rival, failing = max(rivals, key=lambda t: t.score), True
             self._fails = self._fails + 1 if failing else 0
             if self._fails >= self.options.lost_after:
                 self.state, self._fails, self._fixed, self._best_id = "lost", 0, None, None
-                return self._result("lost", f, fixed_now=False)
-            return self._result("fixed", f, fixed_now=False)  # not alive: its prediction
+                return self._result("lost", rival or f, fixed_now=False)
+            if failing:  # doubt for this scan: said as searching, the fix kept until lost
+                return self._result("searching", rival or f, fixed_now=False)
+            return self._result("fixed", f, fixed_now=False)
         if not live:
             return self._result(self.state, None, fixed_now=False)
         best = max(live, key=lambda t: t.score)
@@ -435,19 +440,37 @@ def odometry_motion(T_odom_base: ArrayLike) -> NDArray[np.float64]:
     return out
 
 
+def scan_motions(loc: MapLocalizer, ranges_m: ArrayLike) -> NDArray[np.float64]:
+    """``(N, 3)`` the base's motion ``T_prev_now`` before each of the scans ``(N, B)`` (time
+    order) by :func:`scan_motion`, seen from the base; row 0 and failed matches NaN."""
+    r = np.asarray(ranges_m, dtype=np.float64)
+    T_bl = loc.scanner.T_base_laser.as_array()
+    out = np.full((r.shape[0], 3), np.nan)
+    prev: NDArray[np.float64] | None = None
+    for i in range(r.shape[0]):
+        pts = loc.endpoints(r[i])
+        if prev is not None:
+            u_laser = scan_motion(prev, pts)
+            if u_laser is not None:  # the laser's motion, seen from the base
+                out[i] = se2_compose(se2_compose(T_bl, u_laser), se2_inverse(T_bl))
+        prev = pts
+    return out
+
+
 def track_scans(
     loc: MapLocalizer,
     ranges_m: ArrayLike,
     *,
     odometry: ArrayLike | None = None,
+    motion: ArrayLike | None = None,
     options: TrackerOptions | None = None,
     progress: object | None = None,
 ) -> TrackRun:
     """Run the :class:`Tracker` over scans ``(N, B)`` in time order from a cold start.
 
-    ``odometry``: ``(N, 3)`` ``T_odom_base`` at the scans (NaN where unknown); ``None``:
-    scan-to-scan matching (:func:`scan_motion`, seeded with the previous step's motion).
-    ``progress``: a tqdm bar (updated once per scan) or ``None``.
+    ``odometry``: ``(N, 3)`` ``T_odom_base`` at the scans (NaN where unknown); else
+    ``motion``: ``(N, 3)`` scan-to-scan motions already computed (:func:`scan_motions`);
+    else they are computed here. ``progress``: a tqdm bar (updated once per scan) or ``None``.
     """
     r = np.asarray(ranges_m, dtype=np.float64)
     n = int(r.shape[0])
@@ -456,26 +479,16 @@ def track_scans(
     poses = np.full((n, 3), np.nan)
     score = np.full(n, np.nan)
     fixed_now = np.zeros(n, dtype=bool)
-    motion = np.full((n, 3), np.nan)
     if odometry is not None:
-        motion = odometry_motion(odometry)
-        source = "odom"
+        u_all, source = odometry_motion(odometry), "odom"
     else:
+        u_all = scan_motions(loc, r) if motion is None else np.asarray(motion, dtype=np.float64).reshape(n, 3)
         source = "scan"
-        T_bl = loc.scanner.T_base_laser.as_array()
-        prev: NDArray[np.float64] | None = None
-        for i in range(n):
-            pts = loc.endpoints(r[i])
-            if prev is not None:
-                u_laser = scan_motion(prev, pts)
-                if u_laser is not None:  # the laser's motion, seen from the base
-                    motion[i] = se2_compose(se2_compose(T_bl, u_laser), se2_inverse(T_bl))
-            prev = pts
     for i in range(n):
-        u = motion[i] if np.all(np.isfinite(motion[i])) else None
+        u = u_all[i] if i > 0 and np.all(np.isfinite(u_all[i])) else None
         st = tr.step(r[i], u, from_scans=source == "scan")
         states.append(st.state)
         poses[i], score[i], fixed_now[i] = st.pose, st.evidence, st.fixed_now
         if progress is not None:
             progress.update(1)  # type: ignore[attr-defined]
-    return TrackRun(tuple(states), poses, score, fixed_now, motion, source)
+    return TrackRun(tuple(states), poses, score, fixed_now, u_all, source)

@@ -1,0 +1,282 @@
+"""Cold starts and kidnaps: the tracker (``mapkit localize --track``) against single scans.
+
+Issue 19, part 2. On every real map + recording pair in ``../shared/data`` (Intel, CSAIL; the
+maps cleaned with ``mapkit clean`` defaults, heading unknown, nothing trained, motion from
+scan-to-scan matching: these recordings have no odometry), in this one run:
+
+* **starts**: ``N_STARTS`` cold starts spread evenly over each recording; from each the tracker
+  runs forward for up to ``WINDOW`` scans knowing nothing before. Per start: scans, seconds and
+  metres driven (ground truth) to the first ``fixed`` state, and whether the run made a wrong
+  fix (any ``fixed`` scan farther than 0.25 m or 5 deg from the ground truth before the window
+  ends: a wrong fix counts against the method however soon it is corrected);
+* the same starts for **single-scan** ``localize``: the first ``confident`` scan from the start,
+  and whether it is right;
+* **kidnaps**: ``N_KIDNAPS`` splices of two segments of a recording whose places are at least
+  5 m apart (``KIDNAP_BEFORE`` scans, then ``KIDNAP_AFTER`` from elsewhere; the motion across
+  the splice is whatever scan matching makes of it); the delay until ``lost`` and until the
+  new right fix, in scans and metres driven after the splice.
+
+Writes benchmarks/results/track.json. Every figure is from this machine's run; the tracked
+pose's error once fixed is over every fixed scan of every start.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+SHARED = ROOT.parent / "shared" / "data"
+PAIRS = {
+    "intel": (SHARED / "intel" / "intel.mcap", SHARED / "intel" / "intel_map.yaml"),
+    "csail": (SHARED / "bags" / "csail_ros1.bag", SHARED / "bags" / "csail_map.yaml"),
+}
+N_STARTS = 50
+WINDOW = 40
+N_KIDNAPS = 20
+KIDNAP_BEFORE = 15
+KIDNAP_AFTER = 30
+SUCCESS_M, SUCCESS_DEG = 0.25, 5.0
+
+
+def _right(est: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    from mapkit.geometry import wrap_angle
+
+    d = np.hypot(est[..., 0] - gt[..., 0], est[..., 1] - gt[..., 1])
+    a = np.degrees(np.abs(wrap_angle(est[..., 2] - gt[..., 2])))
+    return np.asarray((d <= SUCCESS_M) & (a <= SUCCESS_DEG))
+
+
+def _driven(gt: np.ndarray, a: int, b: int) -> float:
+    """Metres driven (ground truth) from scan ``a`` to scan ``b``."""
+    return float(np.hypot(*np.diff(gt[a : b + 1, :2], axis=0).T).sum()) if b > a else 0.0
+
+
+def _pct(v: list[float], q: float) -> float | None:
+    return float(np.percentile(v, q)) if v else None
+
+
+def pair(name: str, tmp: Path) -> dict[str, Any]:
+    from mapkit.localize.run import LocalizeOptions, prepare_recording_localizer
+    from mapkit.localize.track import scan_motions, track_scans
+    from mapkit.occupancy.clean import clean_map_file
+    from mapkit.occupancy.occmap import load_map
+    from mapkit.recordings.laserscans import read_scans
+    from mapkit.recordings.trajectories import read_ground_truth
+
+    bag, src = PAIRS[name]
+    if not bag.exists():
+        return {"skipped": f"{bag} is missing"}
+    clean = tmp / f"{name}_clean.yaml"
+    clean_map_file(src, clean, force=True)
+    m = load_map(clean)
+    scans = read_scans(bag)
+    prepared = prepare_recording_localizer(bag, m, scans.scanner, scans.topic, LocalizeOptions(threads=2))
+    loc = prepared.localizer
+    r = scans.ranges_m.astype(np.float64)
+    t_ns = scans.stamp_ns
+    gt_laser = read_ground_truth(bag).at(t_ns, 50_000_000)  # T_map_laser, the source map frame
+    from mapkit.geometry import se2_compose, se2_inverse
+
+    T_clean_source = np.asarray(m.mapkit_meta.get("T_clean_source", [0.0, 0.0, 0.0]), dtype=np.float64)
+    T_lb = se2_inverse(scans.scanner.T_base_laser.as_array())
+    ok_gt = np.all(np.isfinite(gt_laser), axis=1)
+    gt = np.full_like(gt_laser, np.nan)
+    gt[ok_gt] = se2_compose(T_clean_source, se2_compose(gt_laser[ok_gt], T_lb))  # T_clean_base
+    n = r.shape[0]
+
+    t0 = time.perf_counter()
+    single, _ = prepared.localize(r)
+    single_s = time.perf_counter() - t0
+    assert single.confident is not None
+    s_right = _right(single.best(), gt)
+    t0 = time.perf_counter()
+    motion = scan_motions(loc, r)
+    motion_s = time.perf_counter() - t0
+
+    starts = np.linspace(0, n - WINDOW - 1, N_STARTS).astype(int)
+    rows: list[dict[str, Any]] = []
+    err_cm: list[float] = []
+    err_deg: list[float] = []
+    t_track = 0.0
+    scans_tracked = 0
+    for s in starts.tolist():
+        sl = slice(s, s + WINDOW)
+        t0 = time.perf_counter()
+        run = track_scans(loc, r[sl], motion=np.vstack([np.full((1, 3), np.nan), motion[s + 1 : s + WINDOW]]))
+        t_track += time.perf_counter() - t0
+        scans_tracked += WINDOW
+        fixed = np.array([st == "fixed" for st in run.states])
+        right = _right(run.poses, gt[sl])
+        first = int(np.flatnonzero(fixed)[0]) if fixed.any() else None
+        wrong = bool((fixed & ~right & ok_gt[sl]).any())
+        good = fixed & right & ok_gt[sl]
+        e = np.hypot(*(run.poses[good, :2] - gt[sl][good, :2]).T) * 100.0
+        err_cm += e.tolist()
+        from mapkit.geometry import wrap_angle
+
+        err_deg += np.degrees(np.abs(wrap_angle(run.poses[good, 2] - gt[sl][good, 2]))).tolist()
+        conf = np.flatnonzero(single.confident[sl])
+        s_first = int(conf[0]) if conf.size else None
+        rows.append(
+            {
+                "start": s,
+                "track_first_fix_scans": None if first is None else first + 1,
+                "track_first_fix_s": None if first is None else float((t_ns[s + first] - t_ns[s]) / 1e9),
+                "track_first_fix_m": None if first is None else _driven(gt, s, s + first),
+                "track_first_fix_right": None if first is None else bool(right[first]),
+                "track_wrong_fix": wrong,
+                "single_first_confident_scans": None if s_first is None else s_first + 1,
+                "single_first_confident_m": None if s_first is None else _driven(gt, s, s + s_first),
+                "single_first_confident_right": None if s_first is None else bool(s_right[s + s_first]),
+            }
+        )
+
+    def summary(prefix: str, right_key: str) -> dict[str, Any]:
+        fixed = [x for x in rows if x[f"{prefix}_scans"] is not None]
+        m_list = [x[f"{prefix}_m"] for x in fixed]
+        sc = [x[f"{prefix}_scans"] for x in fixed]
+        return {
+            "starts": len(rows),
+            "fixed": len(fixed),
+            "right_first": sum(bool(x[right_key]) for x in fixed),
+            "median_scans": _pct(sc, 50), "p95_scans": _pct(sc, 95),
+            "median_m": _pct(m_list, 50), "p95_m": _pct(m_list, 95),
+        }  # fmt: skip
+
+    track_sum = summary("track_first_fix", "track_first_fix_right")
+    track_sum["starts_with_a_wrong_fix"] = sum(x["track_wrong_fix"] for x in rows)
+    track_sum["right_fix_share"] = sum(
+        bool(x["track_first_fix_right"]) and not x["track_wrong_fix"] for x in rows
+    ) / len(rows)
+    single_sum = summary("single_first_confident", "single_first_confident_right")
+
+    # kidnaps: two segments at least 5 m apart
+    rng = np.random.default_rng(0)
+    kid: list[dict[str, Any]] = []
+    tries = 0
+    while len(kid) < N_KIDNAPS and tries < 1000:
+        tries += 1
+        a, b = (int(v) for v in rng.integers(0, n - KIDNAP_AFTER - 1, size=2))
+        if not (ok_gt[a + KIDNAP_BEFORE - 1] and ok_gt[b]):
+            continue
+        if abs(a - b) < KIDNAP_BEFORE + KIDNAP_AFTER:
+            continue
+        if math.hypot(*(gt[a + KIDNAP_BEFORE - 1, :2] - gt[b, :2])) < 5.0:
+            continue
+        idx = np.r_[a : a + KIDNAP_BEFORE, b : b + KIDNAP_AFTER]
+        mot = np.vstack([np.full((1, 3), np.nan), motion[a + 1 : a + KIDNAP_BEFORE]])
+        from mapkit.localize.track import scan_motion
+
+        u_laser = scan_motion(loc.endpoints(r[a + KIDNAP_BEFORE - 1]), loc.endpoints(r[b]))
+        T_bl = loc.scanner.T_base_laser.as_array()
+        u_splice = (
+            np.full(3, np.nan)
+            if u_laser is None
+            else se2_compose(se2_compose(T_bl, u_laser), se2_inverse(T_bl))
+        )
+        mot = np.vstack([mot, u_splice[None], motion[b + 1 : b + KIDNAP_AFTER]])
+        run = track_scans(loc, r[idx], motion=mot)
+        st = list(run.states)
+        fixed_before = "fixed" in st[:KIDNAP_BEFORE]
+        after = st[KIDNAP_BEFORE:]
+        lost = after.index("lost") if "lost" in after else None
+        right = _right(run.poses[KIDNAP_BEFORE:], gt[b : b + KIDNAP_AFTER])
+        refix = next(
+            (
+                j
+                for j in range(lost + 1 if lost is not None else 0, len(after))
+                if after[j] == "fixed" and right[j]
+            ),
+            None,
+        )
+        wrong_after = any(after[j] == "fixed" and not right[j] for j in range(len(after)))
+        kid.append(
+            {
+                "a": a,
+                "b": b,
+                "fixed_before": fixed_before,
+                "lost_after_scans": None if lost is None else lost + 1,
+                "lost_after_m": None if lost is None else _driven(gt, b, b + lost),
+                "right_fix_after_scans": None if refix is None else refix + 1,
+                "right_fix_after_m": None if refix is None else _driven(gt, b, b + refix),
+                "wrong_fix_after_splice": wrong_after,
+            }
+        )
+    lost_m = [k["lost_after_m"] for k in kid if k["lost_after_m"] is not None]
+    refix_m = [k["right_fix_after_m"] for k in kid if k["right_fix_after_m"] is not None]
+    return {
+        "bag": str(bag.relative_to(SHARED)),
+        "scans": n,
+        "single_scan_ms_per_scan_2_workers": 1e3 * single_s / n,
+        "scan_motion_ms_per_scan": 1e3 * motion_s / n,
+        "track_ms_per_scan_one_thread": 1e3 * t_track / scans_tracked,
+        "starts": {"track": track_sum, "single_scan": single_sum, "per_start": rows},
+        "tracked_error_once_fixed": {
+            "median_cm": _pct(err_cm, 50),
+            "p99_cm": _pct(err_cm, 99),
+            "heading_median_deg": _pct(err_deg, 50),
+        },
+        "kidnaps": {
+            "n": len(kid),
+            "fixed_before": sum(k["fixed_before"] for k in kid),
+            "detected_lost": len(lost_m),
+            "lost_median_m": _pct(lost_m, 50),
+            "right_fix_again": len(refix_m),
+            "right_fix_median_m": _pct(refix_m, 50),
+            "wrong_fix_after_splice": sum(k["wrong_fix_after_splice"] for k in kid),
+            "per_kidnap": kid,
+        },
+    }
+
+
+def main() -> None:
+    from mapkit import __version__
+    from mapkit.fileio import atomic_write_text
+
+    t0 = time.perf_counter()
+    result: dict[str, Any] = {
+        "tool": f"mapkit {__version__}",
+        "targets": {
+            "right_fix_share": ">= 99.5 % of starts, no wrong fix",
+            "median_fix": "the first scan",
+            "p95_fix_m": "<= 2 m",
+            "kidnap_lost_median_m": "<= 2 m",
+            "kidnap_refix_median_m": "<= 5 m",
+            "tracked_error": "median <= 2 cm, heading <= 0.3 deg, p99 <= 10 cm",
+            "ms_per_scan": "<= 10 ms, one thread",
+        },
+        "window_scans": WINDOW,
+    }
+    with tempfile.TemporaryDirectory() as d:
+        for name in PAIRS:
+            res = pair(name, Path(d))
+            result[name] = res
+            if "skipped" not in res:
+                t, s, k = res["starts"]["track"], res["starts"]["single_scan"], res["kidnaps"]
+                print(
+                    f"{name}: track right {100 * t['right_fix_share']:.1f} % of {t['starts']} starts, "
+                    f"{t['starts_with_a_wrong_fix']} with a wrong fix, median {t['median_scans']} scans / "
+                    f"{t['median_m']:.2f} m, p95 {t['p95_m']:.2f} m; single scan: {s['fixed']} confident, "
+                    f"{s['right_first']} right first; kidnaps {k['detected_lost']}/{k['n']} lost "
+                    f"(median {k['lost_median_m']}), {k['right_fix_again']} right again "
+                    f"(median {k['right_fix_median_m']} m); "
+                    f"{res['track_ms_per_scan_one_thread']:.1f} ms a scan",
+                    flush=True,
+                )
+    result["bench_wall_s"] = time.perf_counter() - t0
+    out = HERE / "results" / "track.json"
+    atomic_write_text(out, json.dumps(result, indent=2) + "\n")
+    print(f"wrote {out}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()

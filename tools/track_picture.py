@@ -1,0 +1,106 @@
+"""The picture in docs/tracking.md: the tracker's hypotheses over the first scans of a cold start.
+
+    .venv/bin/python tools/track_picture.py            # writes docs/img/tracking/csail_start.png
+
+A cold start on the CSAIL recording (../shared/data/bags/csail_ros1.bag, its map cleaned with
+``mapkit clean`` defaults, motion from scan-to-scan matching), at the start of the
+benchmark where the tracker took longest to fix: left, every track's position on the map
+scan by scan (grey: the others, coloured: the best, the ground truth in black); right, the
+best track's evidence against the fix threshold, the number of tracks and the state.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "data"
+OUT = ROOT / "docs" / "img" / "tracking" / "csail_start.png"
+STEPS = 25
+
+
+def main() -> None:
+    from matplotlib.figure import Figure
+
+    from mapkit.geometry import se2_compose, se2_inverse
+    from mapkit.localize.run import LocalizeOptions, prepare_recording_localizer
+    from mapkit.localize.track import Tracker, scan_motions
+    from mapkit.occupancy.clean import clean_map_file
+    from mapkit.occupancy.occmap import load_map
+    from mapkit.recordings.laserscans import read_scans
+    from mapkit.recordings.trajectories import read_ground_truth
+
+    bag, src = SHARED / "bags" / "csail_ros1.bag", SHARED / "bags" / "csail_map.yaml"
+    if not bag.exists():
+        sys.exit(f"track_picture: {bag} is missing")
+    bench = json.loads((ROOT / "benchmarks" / "results" / "track.json").read_text())
+    per = bench["csail"]["starts"]["per_start"]
+    start = max(per, key=lambda x: x["track_first_fix_scans"] or 0)["start"]
+    with tempfile.TemporaryDirectory() as d:
+        clean = Path(d) / "csail_clean.yaml"
+        clean_map_file(src, clean, force=True)
+        m = load_map(clean)
+    scans = read_scans(bag)
+    prepared = prepare_recording_localizer(bag, m, scans.scanner, scans.topic, LocalizeOptions(threads=2))
+    loc = prepared.localizer
+    r = scans.ranges_m.astype(np.float64)[start : start + STEPS]
+    gt_l = read_ground_truth(bag).at(scans.stamp_ns[start : start + STEPS], 50_000_000)
+    T_cs = np.asarray(m.mapkit_meta.get("T_clean_source", [0.0, 0.0, 0.0]))
+    gt = se2_compose(T_cs, se2_compose(gt_l, se2_inverse(scans.scanner.T_base_laser.as_array())))
+    motion = scan_motions(loc, r)
+    tr = Tracker(loc)
+    tracks, best, ev, n_tr, states = [], [], [], [], []
+    for i in range(STEPS):
+        u = motion[i] if i and np.all(np.isfinite(motion[i])) else None
+        st = tr.step(r[i], u, from_scans=True)
+        tracks.append(np.array([t.pose for t in tr.tracks]).reshape(-1, 3))
+        best.append(st.pose)
+        ev.append(st.evidence)
+        n_tr.append(st.tracks)
+        states.append(st.state)
+    best_a = np.array(best)
+    fig = Figure(figsize=(12.0, 5.0), layout="constrained")
+    ax, ax2 = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.3, 1.0]})
+    img = np.where(m.free_mask, 1.0, np.where(m.occupied_mask, 0.0, 0.75))
+    x0, y0 = m.origin.x_m, m.origin.y_m
+    ext = (x0, x0 + m.width_px * m.resolution_m, y0, y0 + m.height_px * m.resolution_m)
+    ax.imshow(img, cmap="gray", vmin=0, vmax=1, extent=ext, origin="upper")
+    for i, t in enumerate(tracks):
+        ax.plot(t[:, 0], t[:, 1], ".", color="#999999", ms=3, zorder=2, label="tracks" if i == 0 else None)
+    sc = ax.scatter(
+        best_a[:, 0], best_a[:, 1], c=np.arange(STEPS), cmap="viridis", s=14, zorder=3, label="best"
+    )
+    ax.plot(gt[:, 0], gt[:, 1], "-", color="k", lw=1.0, zorder=4, label="ground truth")
+    if "fixed" in states:
+        k = states.index("fixed")
+        ax.plot(*best_a[k, :2], "*", color="#d62728", ms=16, zorder=5, label=f"fixed (scan {k + 1})")
+    fig.colorbar(sc, ax=ax, label="scan since the start", shrink=0.8)
+    lo = np.nanmin(np.vstack([gt[:, :2], best_a[:, :2]]), axis=0) - 6.0
+    hi = np.nanmax(np.vstack([gt[:, :2], best_a[:, :2]]), axis=0) + 6.0
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_title(f"CSAIL, a cold start at scan {start}: the tracks scan by scan", fontsize=10)
+    ax.legend(loc="upper right", fontsize=8)
+    k = np.arange(1, STEPS + 1)
+    ax2.step(k, ev, where="mid", color="#1f77b4", label="best track's evidence (standard errors)")
+    z = loc.options.rule.confident_lead_z
+    ax2.axhline(z, color="#d62728", ls="--", lw=1.0, label=f"calibrated lead threshold {z:.2f}")
+    ax2.step(k, n_tr, where="mid", color="#999999", label="tracks kept")
+    for i, s in enumerate(states):
+        colour = {"fixed": "#2ca02c", "lost": "#d62728"}.get(s, "#ffffff")
+        ax2.axvspan(i + 0.5, i + 1.5, color=colour, alpha=0.12)
+    ax2.set_xlabel("scan since the start (green: fixed)")
+    ax2.set_title("evidence and the state", fontsize=10)
+    ax2.legend(fontsize=8)
+    OUT.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(OUT, dpi=110)
+    print(OUT)
+
+
+if __name__ == "__main__":
+    main()
