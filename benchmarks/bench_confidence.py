@@ -28,12 +28,9 @@ from pathlib import Path
 from typing import Any
 
 HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
-SHARED = ROOT.parent / "shared" / "data"
-PAIRS = {
-    "intel": (SHARED / "intel" / "intel.mcap", SHARED / "intel" / "intel_map.yaml"),
-    "csail": (SHARED / "bags" / "csail_ros1.bag", SHARED / "bags" / "csail_map.yaml"),
-}
+sys.path.insert(0, str(HERE))
+from realpairs import PAIRS, cleaned  # noqa: E402  (benchmarks/ is not a package)
+
 VARIANTS: dict[str, dict[str, str]] = {
     "gap": {"feature": "gap", "unknown": "occupied", "poses": "uniform"},
     "lead": {"feature": "lead", "unknown": "no_return", "poses": "uniform"},
@@ -50,20 +47,14 @@ def pair(name: str, tmp: Path) -> dict[str, Any]:
     from mapkit.evaluate.run import EvaluateOptions, evaluate_recording
     from mapkit.localize.calibrate import CalibrationOptions, calibrate
     from mapkit.localize.setup import build_localizer
-    from mapkit.occupancy.clean import clean_map_file
-    from mapkit.occupancy.occmap import load_map
-    from mapkit.recordings.laserscans import read_scans
     from mapkit.recordings.window import ScanWindow, parse_window_bound
 
-    bag, src = PAIRS[name]
-    if not bag.exists():
-        return {"skipped": f"{bag} is missing"}
-    clean = tmp / f"{name}_clean.yaml"
-    clean_map_file(src, clean, force=True)
-    m = load_map(clean)
-    scanner = read_scans(bag).scanner
-    loc = build_localizer(m, scanner)
-    out: dict[str, Any] = {"bag": str(bag.relative_to(SHARED))}
+    p = cleaned(name, tmp)
+    if p is None:
+        return {"skipped": f"{PAIRS[name][0]} is missing"}
+    bag, clean, m = p.bag, p.clean, p.map
+    loc = build_localizer(m, p.scans.scanner)
+    out: dict[str, Any] = {"bag": p.label}
     for label, v in VARIANTS.items():
         t0 = time.perf_counter()
         cal = calibrate(loc, CalibrationOptions(**v), workers=2)  # type: ignore[arg-type]

@@ -33,12 +33,9 @@ from typing import Any
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
-SHARED = ROOT.parent / "shared" / "data"
-PAIRS = {
-    "intel": (SHARED / "intel" / "intel.mcap", SHARED / "intel" / "intel_map.yaml"),
-    "csail": (SHARED / "bags" / "csail_ros1.bag", SHARED / "bags" / "csail_map.yaml"),
-}
+sys.path.insert(0, str(HERE))
+from realpairs import PAIRS, cleaned  # noqa: E402  (benchmarks/ is not a package)
+
 N_STARTS = 50
 WINDOW = 40
 N_KIDNAPS = 20
@@ -67,18 +64,12 @@ def _pct(v: list[float], q: float) -> float | None:
 def pair(name: str, tmp: Path) -> dict[str, Any]:
     from mapkit.localize.run import LocalizeOptions, prepare_recording_localizer
     from mapkit.localize.track import scan_motions, track_scans
-    from mapkit.occupancy.clean import clean_map_file
-    from mapkit.occupancy.occmap import load_map
-    from mapkit.recordings.laserscans import read_scans
     from mapkit.recordings.trajectories import read_ground_truth
 
-    bag, src = PAIRS[name]
-    if not bag.exists():
-        return {"skipped": f"{bag} is missing"}
-    clean = tmp / f"{name}_clean.yaml"
-    clean_map_file(src, clean, force=True)
-    m = load_map(clean)
-    scans = read_scans(bag)
+    p = cleaned(name, tmp)
+    if p is None:
+        return {"skipped": f"{PAIRS[name][0]} is missing"}
+    bag, m, scans = p.bag, p.map, p.scans
     prepared = prepare_recording_localizer(bag, m, scans.scanner, scans.topic, LocalizeOptions(threads=2))
     loc = prepared.localizer
     r = scans.ranges_m.astype(np.float64)
@@ -214,7 +205,7 @@ def pair(name: str, tmp: Path) -> dict[str, Any]:
     lost_m = [k["lost_after_m"] for k in kid if k["lost_after_m"] is not None]
     refix_m = [k["right_fix_after_m"] for k in kid if k["right_fix_after_m"] is not None]
     return {
-        "bag": str(bag.relative_to(SHARED)),
+        "bag": p.label,
         "scans": n,
         "single_scan_ms_per_scan_2_workers": 1e3 * single_s / n,
         "scan_motion_ms_per_scan": 1e3 * motion_s / n,
