@@ -52,6 +52,19 @@ echo "== 8. localize the same drive with nothing but the map (mapkit localize: g
 "$root/$VENV/bin/evaluate" apartment_run.mcap --map apartment.yaml --method correlative -o apartment_report_correlative --force --quiet
 
 echo
+echo "== 8b. the same drive tracked from a cold start half-way (--track: hypotheses carried across scans,"
+echo "       motion from scan matching): scans to the first fix, beside the single scan's first confident one"
+"$mapkit" localize apartment_run.mcap --map apartment.yaml --track --from 0.5 -o apartment_tracked --force --quiet
+"$root/$VENV/bin/python" - apartment_tracked <<'PY'
+import csv, json, sys
+out = sys.argv[1]
+first = json.load(open(f"{out}/summary.json"))["track"]["first_fix"]
+rows = list(csv.DictReader(open(f"{out}/poses.csv")))
+single = next((i + 1 for i, r in enumerate(rows) if r["confident"] == "true"), None)
+print(f"tracked: first fix at scan {first['scans']} ({first['seconds']} s); single scan: first confident at scan {single}")
+PY
+
+echo
 echo "== 9. the robot's own drive: 120 s with noise, dropped beams, people and things the map no longer holds"
 "$mapkit" simulate --map apartment.yaml --duration 120 --seed 5 --noise-sigma 0.02 --dropout 0.03 --obstacles 0.3 \
     --vanished 0.3 --people 4 -o apartment_robot.mcap --force --quiet
