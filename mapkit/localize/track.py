@@ -71,6 +71,9 @@ class TrackerOptions:
             mistakes slide a scan a metre along a corridor (odometry's are small and smooth).
         unknown_gate_m: the gate when the motion is unknown (``None``).
         max_tracks: tracks kept (the best by evidence).
+        search_every: while a fix is healthy (its last scan scored the rule's
+            ``confident_score``, the motion is known), the global search runs on every
+            ``search_every``-th scan only, the fix's prediction refined on the others.
         lost_after: scans in a row a fixed track must fail before ``lost``.
     """
 
@@ -81,13 +84,14 @@ class TrackerOptions:
     unknown_gate_m: float = 2.0
     max_tracks: int = 16
     lost_after: int = 2
+    search_every: int = 1
 
     def __post_init__(self) -> None:
         for name in ("gate_m", "gate_per_m", "gate_yaw_rad", "scan_gate_m", "unknown_gate_m"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise UsageError(f"tracker: {name} must be a finite number >= 0, got {v!r}")
-        for name in ("max_tracks", "lost_after"):
+        for name in ("max_tracks", "lost_after", "search_every"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise UsageError(f"tracker: {name} must be a whole number >= 1, got {v!r}")
@@ -165,8 +169,14 @@ class Tracker:
             gate = max(gate, o.scan_gate_m)
         from mapkit.localize.correlative import TooFewPoints
 
-        try:  # the scan's own proposals every scan: rivals of a fix, and the way back after a slip
-            proposals = loc.proposer.propose(pts, None, r)
+        f = self._fixed
+        healthy = (
+            self.state == "fixed" and self._fails == 0 and f is not None and u is not None
+            and math.isfinite(f.score) and f.score >= rule.confident_score
+        )  # fmt: skip
+        search = not healthy or self.k % o.search_every == 0
+        try:  # the scan's own proposals: rivals of a fix, and the way back after a slip
+            proposals = loc.proposer.propose(pts, None, r) if search else np.zeros((0, 3))
         except TooFewPoints:
             proposals = np.zeros((0, 3))
         T_bl = loc.scanner.T_base_laser.as_array()
