@@ -147,11 +147,36 @@ def test_scan_to_scan_motion_recovers_a_step_and_refuses_a_poor_match() -> None:
     assert scan_motion(pts(ra), pts(ra)[:5]) is None
 
 
+def test_a_healthy_fix_searches_less_often_and_stays_right(world: tuple[OccupancyMap, MapLocalizer]) -> None:
+    m, loc = world
+    poses = _drive([(117, 30), (117.5, 58), (117.5, 75), (60, 75), (20, 75)])
+    scans = _scans(m, poses, seed=1)
+    calls = {"n": 0}
+    propose = loc.proposer.propose
+
+    def counted(*a: object, **k: object) -> np.ndarray:
+        calls["n"] += 1
+        return propose(*a, **k)  # type: ignore[arg-type]
+
+    loc.proposer.propose = counted  # type: ignore[method-assign]
+    try:
+        tr = Tracker(loc, TrackerOptions(search_every=4))
+        steps = [tr.step(s, u) for s, u in zip(scans, [None, *_odometry(poses, seed=2)], strict=True)]
+    finally:
+        loc.proposer.propose = propose  # type: ignore[method-assign]
+    fixed = [i for i, s in enumerate(steps) if s.state == "fixed"]
+    assert fixed and calls["n"] < len(steps) - len(fixed) // 2  # fewer searches than scans
+    for i in fixed:
+        assert math.hypot(*(steps[i].pose[:2] - poses[i, :2])) < 0.25
+
+
 def test_bad_tracker_options_are_refused() -> None:
     with pytest.raises(UsageError, match="gate_m"):
         TrackerOptions(gate_m=-1.0)
     with pytest.raises(UsageError, match="lost_after"):
         TrackerOptions(lost_after=0)
+    with pytest.raises(UsageError, match="search_every"):
+        TrackerOptions(search_every=0)
 
 
 # -------------------------------------------------------------- recordings and the command
