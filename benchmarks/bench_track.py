@@ -62,9 +62,9 @@ def _pct(v: list[float], q: float) -> float | None:
 
 
 def pair(name: str, tmp: Path) -> dict[str, Any]:
+    from mapkit.geometry import wrap_angle
     from mapkit.localize.run import LocalizeOptions, prepare_recording_localizer
     from mapkit.localize.track import scan_motions, track_scans
-    from mapkit.recordings.trajectories import read_ground_truth
 
     p = cleaned(name, tmp)
     if p is None:
@@ -74,14 +74,8 @@ def pair(name: str, tmp: Path) -> dict[str, Any]:
     loc = prepared.localizer
     r = scans.ranges_m.astype(np.float64)
     t_ns = scans.stamp_ns
-    gt_laser = read_ground_truth(bag).at(t_ns, 50_000_000)  # T_map_laser, the source map frame
-    from mapkit.geometry import se2_compose, se2_inverse
-
-    T_clean_source = np.asarray(m.mapkit_meta.get("T_clean_source", [0.0, 0.0, 0.0]), dtype=np.float64)
-    T_lb = se2_inverse(scans.scanner.T_base_laser.as_array())
-    ok_gt = np.all(np.isfinite(gt_laser), axis=1)
-    gt = np.full_like(gt_laser, np.nan)
-    gt[ok_gt] = se2_compose(T_clean_source, se2_compose(gt_laser[ok_gt], T_lb))  # T_clean_base
+    gt = p.ground_truth_base()
+    ok_gt = np.all(np.isfinite(gt), axis=1)
     n = r.shape[0]
 
     t0 = time.perf_counter()
@@ -112,8 +106,6 @@ def pair(name: str, tmp: Path) -> dict[str, Any]:
         good = fixed & right & ok_gt[sl]
         e = np.hypot(*(run.poses[good, :2] - gt[sl][good, :2]).T) * 100.0
         err_cm += e.tolist()
-        from mapkit.geometry import wrap_angle
-
         err_deg += np.degrees(np.abs(wrap_angle(run.poses[good, 2] - gt[sl][good, 2]))).tolist()
         conf = np.flatnonzero(single.confident[sl])
         s_first = int(conf[0]) if conf.size else None
@@ -164,17 +156,12 @@ def pair(name: str, tmp: Path) -> dict[str, Any]:
         if math.hypot(*(gt[a + KIDNAP_BEFORE - 1, :2] - gt[b, :2])) < 5.0:
             continue
         idx = np.r_[a : a + KIDNAP_BEFORE, b : b + KIDNAP_AFTER]
-        mot = np.vstack([np.full((1, 3), np.nan), motion[a + 1 : a + KIDNAP_BEFORE]])
-        from mapkit.localize.track import scan_motion
-
-        u_laser = scan_motion(loc.endpoints(r[a + KIDNAP_BEFORE - 1]), loc.endpoints(r[b]))
-        T_bl = loc.scanner.T_base_laser.as_array()
-        u_splice = (
-            np.full(3, np.nan)
-            if u_laser is None
-            else se2_compose(se2_compose(T_bl, u_laser), se2_inverse(T_bl))
-        )
-        mot = np.vstack([mot, u_splice[None], motion[b + 1 : b + KIDNAP_AFTER]])
+        # the motion across the splice: whatever scan matching makes of the two scans
+        u_splice = scan_motions(loc, r[[a + KIDNAP_BEFORE - 1, b]])[1]
+        mot = np.vstack([
+            np.full((1, 3), np.nan), motion[a + 1 : a + KIDNAP_BEFORE], u_splice[None],
+            motion[b + 1 : b + KIDNAP_AFTER],
+        ])  # fmt: skip
         run = track_scans(loc, r[idx], motion=mot)
         st = list(run.states)
         fixed_before = "fixed" in st[:KIDNAP_BEFORE]

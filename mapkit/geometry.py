@@ -23,6 +23,7 @@ __all__ = [
     "se2_compose",
     "se2_from_matrix",
     "se2_inverse",
+    "se2_rotate_covariance",
     "se2_to_matrix",
     "se2_transform_points",
     "wrap_angle",
@@ -54,6 +55,14 @@ def se2_compose(T_a_b: ArrayLike, T_b_c: ArrayLike) -> FloatArray:
     y = ab[..., 1] + s * bc[..., 0] + c * bc[..., 1]
     yaw = wrap_angle(ab[..., 2] + bc[..., 2])
     return np.stack(np.broadcast_arrays(x, y, yaw), axis=-1)
+
+
+def se2_rotate_covariance(cov: ArrayLike, yaw_rad: float) -> FloatArray:
+    """Pose covariances ``(..., 3, 3)`` (x, y, yaw) carried into a frame turned by ``yaw_rad``:
+    ``A cov A^T`` with ``A = diag(R(yaw), 1)`` (a translation changes nothing)."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    A = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return np.asarray(A @ np.asarray(cov, dtype=np.float64) @ A.T, dtype=np.float64)
 
 
 def se2_inverse(T_a_b: ArrayLike) -> FloatArray:

@@ -19,7 +19,9 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared" / "data"
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from realpairs import PAIRS, cleaned  # noqa: E402  (benchmarks/ is not a package)
+
 OUT = ROOT / "docs" / "img" / "tracking" / "csail_start.png"
 STEPS = 25
 
@@ -27,31 +29,21 @@ STEPS = 25
 def main() -> None:
     from matplotlib.figure import Figure
 
-    from mapkit.geometry import se2_compose, se2_inverse
     from mapkit.localize.run import LocalizeOptions, prepare_recording_localizer
     from mapkit.localize.track import Tracker, scan_motions
-    from mapkit.occupancy.clean import clean_map_file
-    from mapkit.occupancy.occmap import load_map
-    from mapkit.recordings.laserscans import read_scans
-    from mapkit.recordings.trajectories import read_ground_truth
 
-    bag, src = SHARED / "bags" / "csail_ros1.bag", SHARED / "bags" / "csail_map.yaml"
-    if not bag.exists():
-        sys.exit(f"track_picture: {bag} is missing")
     bench = json.loads((ROOT / "benchmarks" / "results" / "track.json").read_text())
     per = bench["csail"]["starts"]["per_start"]
     start = max(per, key=lambda x: x["track_first_fix_scans"] or 0)["start"]
     with tempfile.TemporaryDirectory() as d:
-        clean = Path(d) / "csail_clean.yaml"
-        clean_map_file(src, clean, force=True)
-        m = load_map(clean)
-    scans = read_scans(bag)
+        pair = cleaned("csail", Path(d))
+    if pair is None:
+        sys.exit(f"track_picture: {PAIRS['csail'][0]} is missing")
+    bag, m, scans = pair.bag, pair.map, pair.scans
     prepared = prepare_recording_localizer(bag, m, scans.scanner, scans.topic, LocalizeOptions(threads=2))
     loc = prepared.localizer
     r = scans.ranges_m.astype(np.float64)[start : start + STEPS]
-    gt_l = read_ground_truth(bag).at(scans.stamp_ns[start : start + STEPS], 50_000_000)
-    T_cs = np.asarray(m.mapkit_meta.get("T_clean_source", [0.0, 0.0, 0.0]))
-    gt = se2_compose(T_cs, se2_compose(gt_l, se2_inverse(scans.scanner.T_base_laser.as_array())))
+    gt = pair.ground_truth_base()[start : start + STEPS]
     motion = scan_motions(loc, r)
     tr = Tracker(loc)
     tracks, best, ev, n_tr, states = [], [], [], [], []

@@ -43,7 +43,7 @@ from numpy.typing import ArrayLike, NDArray
 from mapkit.errors import UsageError
 from mapkit.geometry import wrap_angle
 
-__all__ = ["Decision", "DecisionRule", "decide", "distinct", "lead_z", "reason_kind"]
+__all__ = ["Decision", "DecisionRule", "decide", "distinct", "lead_z", "reason_kind", "same_place"]
 
 
 @dataclass(frozen=True)
@@ -127,6 +127,16 @@ class Decision:
     confident: bool
 
 
+def same_place(poses: ArrayLike, pose: ArrayLike, rule: DecisionRule) -> NDArray[np.bool_]:
+    """``(K,)`` whether each of ``poses`` ``(K, 3)`` lies within ``nms_radius_m`` *and*
+    ``nms_yaw_rad`` of ``pose`` ``(3,)``: one place to :func:`distinct` and the tracker."""
+    p = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    q = np.asarray(pose, dtype=np.float64).reshape(3)
+    d = np.hypot(p[:, 0] - q[0], p[:, 1] - q[1])
+    dyaw = np.abs(wrap_angle(p[:, 2] - q[2]))
+    return np.asarray((d <= rule.nms_radius_m) & (dyaw <= rule.nms_yaw_rad))
+
+
 def distinct(poses: NDArray[np.float64], scores: NDArray[np.float64], rule: DecisionRule) -> NDArray[np.intp]:
     """Non-maximum suppression in x, y and yaw: indices of distinct candidates, best first.
 
@@ -141,12 +151,8 @@ def distinct(poses: NDArray[np.float64], scores: NDArray[np.float64], rule: Deci
     idx = idx[np.lexsort((idx, -scores[idx]))]
     kept: list[int] = []
     for i in idx:
-        if kept:
-            k = np.asarray(kept)
-            d = np.hypot(poses[k, 0] - poses[i, 0], poses[k, 1] - poses[i, 1])
-            dyaw = np.abs(wrap_angle(poses[k, 2] - poses[i, 2]))
-            if np.any((d <= rule.nms_radius_m) & (dyaw <= rule.nms_yaw_rad)):
-                continue
+        if kept and same_place(poses[kept], poses[i], rule).any():
+            continue
         kept.append(int(i))
     return np.asarray(kept, dtype=np.intp)
 

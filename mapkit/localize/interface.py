@@ -100,7 +100,7 @@ class Hypotheses:
         decisions unchanged. ``T_new_map`` ``[x_m, y_m, yaw_rad]``."""
         from dataclasses import replace
 
-        from mapkit.geometry import se2_compose
+        from mapkit.geometry import se2_compose, se2_rotate_covariance
 
         T = np.asarray(T_new_map, dtype=np.float64).reshape(3)
         flat = self.poses.reshape(-1, 3)
@@ -110,9 +110,7 @@ class Hypotheses:
             moved[ok] = se2_compose(T, flat[ok])
         cov = self.covariance
         if cov is not None:
-            c, s = np.cos(T[2]), np.sin(T[2])
-            A = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-            cov = np.asarray(A @ cov @ A.T, dtype=np.float64)
+            cov = se2_rotate_covariance(cov, float(T[2]))
         return replace(self, poses=moved.reshape(self.poses.shape), covariance=cov)
 
     def reason(self, i: int) -> str:

@@ -429,16 +429,32 @@ class MapLocalizer:
         self, ranges_m: NDArray[np.float64], pts: NDArray[np.float64], cand: NDArray[np.float64]
     ) -> tuple[ScanFix, tuple[NDArray[np.float64], ...]]:
         """Refine candidates ``(K, 3)`` laser poses, score them, decide; also returns the refined
-        ``(base poses (K, 3), scores (K,), laser poses (K, 3), covariances (K, 3, 3))``."""
+        candidates (:meth:`refine_and_score`)."""
+        refined = self.refine_and_score(ranges_m, pts, cand)
+        return self._decide_refined(ranges_m, pts.shape[0], *refined), refined
+
+    def refine_and_score(
+        self, ranges_m: NDArray[np.float64], pts: NDArray[np.float64], cand: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], ...]:
+        """The refine and score stages for candidates ``(K, 3)`` (laser poses) of one scan
+        (ranges ``(B,)``, endpoints ``pts`` ``(M, 2)``): ``(base poses (K, 3), scores (K,),
+        laser poses (K, 3), covariances (K, 3, 3))``, in the candidates' order."""
         if cand.shape[0] == 0:
-            empty = (np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3, 3)))
-            return self._decide_refined(ranges_m, pts.shape[0], *empty), empty
+            return (np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3, 3)))
         ref = refine_lm(self.lm_field, pts, cand, min_points=1)  # covariance: the best's, in fix()
         T_map_laser = ref.T_map_laser
         T_map_base = se2_compose(T_map_laser, self._T_laser_base)
         scores = self.scorer.score(ranges_m[None, :], T_map_base[None])[0]
-        refined = (T_map_base, scores, T_map_laser, self._bounded(ref.information, ref.covariance))
-        return self._decide_refined(ranges_m, pts.shape[0], *refined), refined
+        return (T_map_base, scores, T_map_laser, self._bounded(ref.information, ref.covariance))
+
+    def lead(
+        self, ranges_m: NDArray[np.float64], T_map_base_a: ArrayLike, T_map_base_b: ArrayLike
+    ) -> float:
+        """:func:`~mapkit.localize.decide.lead_z` of base pose ``a`` over ``b`` ``(3,)`` on one
+        scan ``(B,)``: how far ``a`` explains it better, beam by beam, in standard errors."""
+        pair = np.stack([np.asarray(T_map_base_a), np.asarray(T_map_base_b)]).astype(np.float64)
+        resp = self.scorer.responsibilities(ranges_m[None, :], pair[None])[0]
+        return lead_z(resp[0], resp[1])
 
     def _bounded(self, info: NDArray[np.float64], cov: NDArray[np.float64]) -> NDArray[np.float64]:
         """Covariances ``(K, 3, 3)`` with a degenerate direction (a corridor whose ends are out of
@@ -470,8 +486,7 @@ class MapLocalizer:
         d = decide(T_map_base, scores, n_returns, rule)
         lead = math.inf
         if d.localized and d.order.size > 1:  # the best against the runner-up, beam by beam
-            resp = self.scorer.responsibilities(ranges_m[None, :], T_map_base[d.order[:2]][None])[0]
-            lead = lead_z(resp[0], resp[1])
+            lead = self.lead(ranges_m, T_map_base[d.order[0]], T_map_base[d.order[1]])
             d = decide(T_map_base, scores, n_returns, rule, lead)
         order = d.order[: self.top_k]
         cov = np.full((3, 3), np.nan)

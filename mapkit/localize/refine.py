@@ -44,7 +44,7 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mapkit.geometry import se2_compose, se2_inverse
+from mapkit.geometry import se2_compose, se2_inverse, se2_rotate_covariance
 from mapkit.localize.field import distance_field, interior_depth_fields
 
 __all__ = [
@@ -67,13 +67,6 @@ KERNELS: dict[str, int] = {"huber": 0, "cauchy": 1, "tukey": 2, "l2": 3}
 
 MIN_POINTS_DEFAULT = 20
 """Fewer valid scan points than this are refused with ``ValueError``."""
-
-
-def _rotate_covariances(cov: FloatArray, yaw_rad: float) -> FloatArray:
-    """``A cov A^T`` with ``A = diag(R(yaw), 1)`` for ``(K, 3, 3)`` covariances."""
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    A = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return np.asarray(A @ cov @ A.T, dtype=np.float64)
 
 
 def _inverse_3x3_batch(m: FloatArray) -> FloatArray:
@@ -370,7 +363,7 @@ def refine_lm(
     yaw0 = float(lm_field.T_map_grid[2])
     if covariance_model == "scaled":
         # R orthogonal: information rotates like a covariance
-        info = _rotate_covariances(H / s2[:, None, None], yaw0)
+        info = se2_rotate_covariance(H / s2[:, None, None], yaw0)
         cov = _inverse_3x3_batch(info)
     elif covariance_model == "sandwich":
         last = stages[-1]
@@ -381,7 +374,7 @@ def refine_lm(
         B = np.einsum("kci,kcj->kij", S, S)
         Hinv = _inverse_3x3_batch(H)
         n = pts.shape[0]
-        cov = _rotate_covariances(Hinv @ B @ Hinv * (n / max(n - 3, 1)), yaw0)
+        cov = se2_rotate_covariance(Hinv @ B @ Hinv * (n / max(n - 3, 1)), yaw0)
         info = _inverse_3x3_batch(cov)
     elif covariance_model == "map":
         last = stages[-1]
@@ -398,11 +391,11 @@ def refine_lm(
         B += map_surface_sigma_m**2 * np.einsum("ki,kj->kij", g, g)
         Hinv = _inverse_3x3_batch(H)
         with np.errstate(invalid="ignore"):
-            cov = _rotate_covariances(Hinv @ B @ Hinv, yaw0)
+            cov = se2_rotate_covariance(Hinv @ B @ Hinv, yaw0)
         info = _inverse_3x3_batch(cov)
         bad = ~np.isfinite(cov).all(axis=(1, 2))  # a direction the scan cannot fix: inf variance,
         cov[bad] = np.diag([np.inf, np.inf, np.inf])  # and the scaled information, finite and
-        info[bad] = _rotate_covariances(H[bad] / s2[bad, None, None], yaw0)  # singular, to bound it
+        info[bad] = se2_rotate_covariance(H[bad] / s2[bad, None, None], yaw0)  # singular, to bound it
     else:
         raise ValueError(f"covariance_model must be 'scaled', 'sandwich' or 'map', got {covariance_model!r}")
     cur = cur.copy()

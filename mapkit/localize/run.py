@@ -603,7 +603,7 @@ def localize_recording(
             odometry = odo.at(stamps, ODOM_MAX_DT_NS)
             say(f"motion   {odo.source}: {int(np.isfinite(odometry).all(axis=1).sum())} of {n} scans")
     if opts.track and odometry is None:
-        say("motion   scan-to-scan matching (Open3D ICP between consecutive scans)")
+        say("motion   scan-to-scan matching (the correlative search over the previous scan)")
     prepared = prepare_recording_localizer(
         bag_path, m, scanner, scans.topic, opts, progress=progress, info=say
     )
@@ -612,9 +612,11 @@ def localize_recording(
     t_prepare = time.perf_counter()
 
     hyp, loc_workers = prepared.localize(ranges, progress=progress)
-    track_run, track_cov = None, np.zeros((0, 3, 3))
+    track_run, track_cov, track_summary = None, np.zeros((0, 3, 3)), None
     if opts.track:
-        track_run, track_cov = _track(prepared.localizer, ranges, stamps, odometry, T_out_map, progress)
+        track_run, track_cov, track_summary = _track(
+            prepared.localizer, ranges, stamps, odometry, T_out_map, progress
+        )
     t_localize = time.perf_counter()
     if T_out_map is not None:  # every pose written in the frame of the map the robot uses
         hyp = hyp.in_frame(T_out_map)
@@ -674,7 +676,7 @@ def localize_recording(
             "not_localized_reasons": reasons,
         },
         "calibration": prepared.calibration_summary(),
-        "track": None if track_run is None else _track_summary(track_run, stamps),
+        "track": track_summary,
         "timings": {},
         "options": {**opts.as_dict(), "force": force},
         "files": list(files),
@@ -711,26 +713,34 @@ def _track(
     odometry: NDArray[np.float64] | None,
     T_out_map: NDArray[np.float64] | None,
     progress: bool,
-) -> tuple[Any, NDArray[np.float64]]:
-    """The tracker over the scans in time order (``--track``), its poses in the output frame,
-    and the covariance of each new fix (the refinement's at the tracked pose, rotated alike)."""
+) -> tuple[Any, NDArray[np.float64], dict[str, Any]]:
+    """The tracker over the scans in time order (``--track``): its run in the scans' own order
+    with the poses in the output frame, the covariance of each new fix (the refinement's at
+    the tracked pose, rotated alike), and summary.json's ``track`` (the motion used, the time
+    to the first fix, the states)."""
     from dataclasses import replace
 
     from tqdm import tqdm
 
-    from mapkit.geometry import se2_compose
+    from mapkit.geometry import se2_compose, se2_rotate_covariance
     from mapkit.localize.track import track_scans
 
     order = np.argsort(stamps, kind="stable")
     odo = None if odometry is None else odometry[order]
     with tqdm(total=len(order), unit="scan", desc="track", disable=not progress, leave=False) as bar:
         run = track_scans(loc, ranges[order], odometry=odo, progress=bar)
+    summary = {
+        "motion": run.motion_source,
+        "first_fix": run.first_fix(stamps[order]),
+        "fixes": int(run.fixed_now.sum()),
+        "lost": run.states.count("lost"),
+        "states": {k: run.states.count(k) for k in ("searching", "fixed", "lost")},
+    }
     back = np.empty_like(order)
     back[order] = np.arange(order.size)
     run = replace(
         run, states=tuple(run.states[i] for i in back), poses=run.poses[back],
-        track_score=run.track_score[back],
-        fixed_now=run.fixed_now[back], motion=run.motion[back],
+        track_score=run.track_score[back], fixed_now=run.fixed_now[back], motion=run.motion[back],
     )  # fmt: skip
     T_bl = loc.scanner.T_base_laser.as_array()
     covs = []
@@ -738,31 +748,10 @@ def _track(
         fix = loc.fix(ranges[i], candidates=se2_compose(run.poses[i], T_bl)[None])
         covs.append(fix.covariance if fix.localized else np.full((3, 3), np.nan))
     cov = np.asarray(covs, dtype=np.float64).reshape(-1, 3, 3)
-    if T_out_map is not None:
-        ok = np.all(np.isfinite(run.poses), axis=1)
-        poses = run.poses.copy()
-        poses[ok] = se2_compose(T_out_map, run.poses[ok])
-        c, s_ = math.cos(float(T_out_map[2])), math.sin(float(T_out_map[2]))
-        A = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
-        run, cov = replace(run, poses=poses), A @ cov @ A.T
-    return run, cov
-
-
-def _track_summary(run: Any, stamps: NDArray[np.int64]) -> dict[str, Any]:
-    """summary.json's ``track``: the motion used, the time to the first fix, the states."""
-    order = np.argsort(stamps, kind="stable")
-    states = [run.states[i] for i in order]
-    from dataclasses import replace
-
-    timeline = replace(run, fixed_now=run.fixed_now[order], motion=run.motion[order])
-    first = timeline.first_fix(stamps[order])
-    return {
-        "motion": run.motion_source,
-        "first_fix": first,
-        "fixes": int(run.fixed_now.sum()),
-        "lost": int(sum(s == "lost" for s in states)),
-        "states": {k: int(sum(s == k for s in states)) for k in ("searching", "fixed", "lost")},
-    }
+    if T_out_map is not None:  # NaN poses (no track) stay NaN
+        run = replace(run, poses=se2_compose(T_out_map, run.poses))
+        cov = se2_rotate_covariance(cov, float(T_out_map[2]))
+    return run, cov, summary
 
 
 def output_frame(m: OccupancyMap, map_path: Path, choice: str) -> tuple[str, NDArray[np.float64] | None]:

@@ -43,11 +43,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from mapkit.errors import UsageError
 from mapkit.geometry import se2_compose, se2_inverse, wrap_angle
-from mapkit.localize.decide import lead_z
+from mapkit.localize.decide import same_place
 from mapkit.localize.pipeline import MapLocalizer
 
 __all__ = [
-    "MOTIONS", "STATES", "Track", "TrackRun", "TrackStep", "Tracker", "TrackerOptions", "icp_motion",
+    "MOTIONS", "STATES", "Track", "TrackRun", "TrackStep", "Tracker", "TrackerOptions",
     "odometry_motion", "relative_motion", "scan_motion", "scan_motions", "track_scans",
 ]  # fmt: skip
 
@@ -103,7 +103,6 @@ class Track:
 
     pose: NDArray[np.float64]  # (3,) T_map_base
     score: float  # the latest scan's score at the pose
-    born: int  # the scan it was born on
     misses: int = 0
     z_sum: float = 0.0  # sum of per-scan leads while it was the best track
     z_n: int = 0
@@ -145,7 +144,7 @@ class Tracker:
     state: State = "searching"
     k: int = 0
     _fails: int = 0
-    _best_id: int | None = None
+    _best: Track | None = None  # the best track while searching: its evidence runs since then
     _fixed: Track | None = None
 
     def step(
@@ -185,8 +184,7 @@ class Tracker:
         if cand.shape[0] == 0:
             self._predict_only(u)
             return self._result(self.state, self._fixed, fixed_now=False)
-        _, refined = loc._refine_score_decide(r, pts, cand)
-        poses, scores = refined[0], refined[1]
+        poses, scores = loc.refine_and_score(r, pts, cand)[:2]  # no decision needed here
         self._associate(preds, poses, scores, gate, rule.min_score)
         return self._decide(r)
 
@@ -222,25 +220,25 @@ class Tracker:
                 t.pose, t.score, t.misses = p.copy(), math.nan, t.misses + 1
         self.tracks = [t for t in self.tracks if t.misses < 2]
         for j in np.flatnonzero(ok & ~claimed)[np.argsort(-scores[ok & ~claimed], kind="stable")]:
-            if not self._near_a_track(poses[j], rule.nms_radius_m, rule.nms_yaw_rad):
-                self.tracks.append(Track(poses[j].copy(), float(scores[j]), self.k))
+            if not self._near_a_track(poses[j]):
+                self.tracks.append(Track(poses[j].copy(), float(scores[j])))
         # merge tracks that landed on one place: keep the one with the most evidence
         kept: list[Track] = []
-        for t in sorted(
-            self.tracks, key=lambda t: (-t.evidence, -(t.score if math.isfinite(t.score) else -1))
-        ):
-            if not any(_same_place(t.pose, q.pose, rule.nms_radius_m, rule.nms_yaw_rad) for q in kept):
+        for t in sorted(self.tracks, key=lambda t: (-t.evidence, -_finite(t.score))):
+            if not (kept and same_place(np.stack([q.pose for q in kept]), t.pose, rule).any()):
                 kept.append(t)
         kept.sort(key=lambda t: -_finite(t.score))
         self.tracks = kept[: o.max_tracks]
 
-    def _near_a_track(self, pose: NDArray[np.float64], radius_m: float, yaw_rad: float) -> bool:
-        return any(_same_place(pose, t.pose, radius_m, yaw_rad) for t in self.tracks)
+    def _near_a_track(self, pose: NDArray[np.float64]) -> bool:
+        if not self.tracks:
+            return False
+        return bool(same_place(np.stack([t.pose for t in self.tracks]), pose, self.loc.options.rule).any())
 
     def _lead(self, r: NDArray[np.float64], a: Track, b: Track) -> float:
-        """:func:`lead_z` of track ``a`` over track ``b`` on scan ``r``, capped at :data:`_LEAD_CAP`."""
-        resp = self.loc.scorer.responsibilities(r[None, :], np.stack([a.pose, b.pose])[None])[0]
-        z = lead_z(resp[0], resp[1])
+        """The lead of track ``a`` over track ``b`` on scan ``r`` (:meth:`MapLocalizer.lead`),
+        capped at :data:`_LEAD_CAP`."""
+        z = self.loc.lead(r, a.pose, b.pose)
         return min(z, _LEAD_CAP) if not math.isnan(z) else 0.0
 
     def _threshold(self) -> float:
@@ -263,7 +261,7 @@ class Tracker:
                     rival, failing = max(rivals, key=lambda t: t.score), True
             self._fails = self._fails + 1 if failing else 0
             if self._fails >= self.options.lost_after:
-                self.state, self._fails, self._fixed, self._best_id = "lost", 0, None, None
+                self.state, self._fails, self._fixed, self._best = "lost", 0, None, None
                 return self._result("lost", rival or f, fixed_now=False)
             if failing:  # doubt for this scan: said as searching, the fix kept until lost
                 return self._result("searching", rival or f, fixed_now=False)
@@ -276,9 +274,9 @@ class Tracker:
         if others:  # an ambiguous scan (the second within the ambiguity gap) adds no evidence
             second = max(others, key=lambda t: t.score)
             z = self._lead(r, best, second) if best.score - second.score >= rule.ambiguity_gap else 0.0
-        if self._best_id != id(best):  # a new best: its evidence starts now
+        if self._best is not best:  # a new best: its evidence starts now
             best.z_sum, best.z_n = 0.0, 0
-            self._best_id = id(best)
+            self._best = best
         best.z_sum += z
         best.z_n += 1
         if best.evidence >= self._threshold() and best.score >= rule.confident_score and z > 0:
@@ -296,10 +294,6 @@ class Tracker:
 
 def _finite(score: float) -> float:
     return score if math.isfinite(score) else -1.0
-
-
-def _same_place(a: NDArray[np.float64], b: NDArray[np.float64], radius_m: float, yaw_rad: float) -> bool:
-    return bool(math.hypot(a[0] - b[0], a[1] - b[1]) <= radius_m and abs(wrap_angle(a[2] - b[2])) <= yaw_rad)
 
 
 #: Scan-to-scan matching: the grid the previous scan is drawn into, and how far (m) the laser may
@@ -349,47 +343,6 @@ def scan_motion(
         return None
     x, y, yaw = (float(v) for v in found.poses_xyyaw[0])
     return np.array([x, y, float(wrap_angle(yaw))])
-
-
-def icp_motion(
-    prev_xy_m: ArrayLike,
-    now_xy_m: ArrayLike,
-    *,
-    max_correspondence_m: float = 0.5,
-    min_fitness: float = 0.5,
-    guess: ArrayLike | None = None,
-) -> NDArray[np.float64] | None:
-    """Open3D's point-to-point ICP for ``T_prev_now`` ``(3,)`` between two scans' endpoints
-    (``(N, 2)`` and ``(M, 2)``, metres; measured against :func:`scan_motion` on Intel: it
-    needs a start within a few degrees, and the recordings turn 24° between scans at the
-    median, so it is not the default) (2D points at z = 0,
-    the answer's rotation taken about z); ``None`` when the match is poor (fewer than
-    ``min_fitness`` of the new points within ``max_correspondence_m`` of an old one).
-    ``guess``: a starting ``T_prev_now`` (default: not moved)."""
-    import open3d as o3d
-
-    a = np.asarray(prev_xy_m, dtype=np.float64).reshape(-1, 2)
-    b = np.asarray(now_xy_m, dtype=np.float64).reshape(-1, 2)
-    if a.shape[0] < 10 or b.shape[0] < 10:
-        return None
-
-    def cloud(xy: NDArray[np.float64]) -> o3d.geometry.PointCloud:
-        return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.column_stack([xy, np.zeros(len(xy))])))
-
-    g = np.zeros(3) if guess is None else np.asarray(guess, dtype=np.float64).reshape(3)
-    init = np.eye(4)
-    c, s = math.cos(g[2]), math.sin(g[2])
-    init[:2, :2] = [[c, -s], [s, c]]
-    init[:2, 3] = g[:2]
-    reg = o3d.pipelines.registration.registration_icp(
-        cloud(b), cloud(a), max_correspondence_m, init,
-        o3d.pipelines.registration.TransformationEstimationPointToPoint(),
-        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=60),
-    )  # fmt: skip
-    if reg.fitness < min_fitness:
-        return None
-    T = np.asarray(reg.transformation)
-    return np.array([T[0, 3], T[1, 3], math.atan2(T[1, 0], T[0, 0])])
 
 
 def relative_motion(T_a: ArrayLike, T_b: ArrayLike) -> NDArray[np.float64]:
