@@ -14,7 +14,7 @@ import pytest
 from mapkit.errors import UsageError
 from mapkit.geometry import Pose2D, se2_compose, se2_inverse, wrap_angle
 from mapkit.localize.pipeline import LocalizerOptions, MapLocalizer
-from mapkit.localize.track import Tracker, TrackerOptions, relative_motion, scan_motion
+from mapkit.localize.track import Track, Tracker, TrackerOptions, relative_motion, scan_motion
 from mapkit.occupancy.occmap import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 from mapkit.scans.effects import SensorEffects
 from mapkit.scans.scanner import ScannerModel
@@ -170,6 +170,24 @@ def test_a_healthy_fix_searches_less_often_and_stays_right(world: tuple[Occupanc
         assert math.hypot(*(steps[i].pose[:2] - poses[i, :2])) < 0.25
 
 
+def test_a_track_keeps_where_the_motion_puts_it_unless_another_place_is_clearly_better(
+    world: tuple[OccupancyMap, MapLocalizer],
+) -> None:
+    _, loc = world
+    pred = np.array([2.0, 2.0, 0.0])
+    poses = np.array([[2.01, 2.0, 0.0], [2.7, 2.0, 0.0]])  # its refined prediction; a place 0.7 m on
+    for rival, expect in ((0.90, 0), (0.95, 1)):
+        t = Track(pred.copy(), 0.9)
+        tr = Tracker(loc, TrackerOptions(switch_gap=0.05), tracks=[t])
+        tr._associate([pred], poses, np.array([0.87, rival]), 1.5, 0.25)
+        assert np.allclose(t.pose, poses[expect]), (rival, t.pose)
+        assert t.score == pytest.approx([0.87, rival][expect])
+    t = Track(pred.copy(), 0.9)
+    tr = Tracker(loc, TrackerOptions(switch_gap=0.0), tracks=[t])
+    tr._associate([pred], poses, np.array([0.87, 0.90]), 1.5, 0.25)  # 0: the best score in the gate
+    assert np.allclose(t.pose, poses[1])
+
+
 def test_bad_tracker_options_are_refused() -> None:
     with pytest.raises(UsageError, match="gate_m"):
         TrackerOptions(gate_m=-1.0)
@@ -177,6 +195,8 @@ def test_bad_tracker_options_are_refused() -> None:
         TrackerOptions(lost_after=0)
     with pytest.raises(UsageError, match="search_every"):
         TrackerOptions(search_every=0)
+    with pytest.raises(UsageError, match="switch_gap"):
+        TrackerOptions(switch_gap=math.nan)
 
 
 # -------------------------------------------------------------- recordings and the command

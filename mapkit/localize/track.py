@@ -75,6 +75,10 @@ class TrackerOptions:
             ``confident_score``, the motion is known), the global search runs on every
             ``search_every``-th scan only, the fix's prediction refined on the others.
         lost_after: scans in a row a fixed track must fail before ``lost``.
+        switch_gap: a track continues with its own refined prediction (where the motion says
+            it is) unless another candidate inside its gate scores more than this above it
+            (measured on Intel, the whole recording tracked: 3 wrong ``fixed`` scans at 0, 1 at
+            0.05, where the map explains a place 0.3-1 m off a little better than the truth).
     """
 
     gate_m: float = 0.5
@@ -85,9 +89,10 @@ class TrackerOptions:
     max_tracks: int = 16
     lost_after: int = 2
     search_every: int = 1
+    switch_gap: float = 0.05
 
     def __post_init__(self) -> None:
-        for name in ("gate_m", "gate_per_m", "gate_yaw_rad", "scan_gate_m", "unknown_gate_m"):
+        for name in ("gate_m", "gate_per_m", "gate_yaw_rad", "scan_gate_m", "unknown_gate_m", "switch_gap"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise UsageError(f"tracker: {name} must be a finite number >= 0, got {v!r}")
@@ -214,6 +219,8 @@ class Tracker:
             inside = ok & ~claimed & (d <= gate_m) & (dyaw <= o.gate_yaw_rad)
             if inside.any():
                 j = int(np.flatnonzero(inside)[np.argmax(scores[inside])])
+                if o.switch_gap > 0 and inside[i] and scores[j] - scores[i] < o.switch_gap:
+                    j = i  # the refined prediction: the motion says it is here
                 claimed[j] = True
                 t.pose, t.score, t.misses = poses[j].copy(), float(scores[j]), 0
             else:
