@@ -565,6 +565,7 @@ def localize_recording(
     n = int(picked.size)
     ranges = np.asarray(scans.ranges_m[picked], dtype=np.float64)
     stamps = np.asarray(scans.stamp_ns[picked], dtype=np.int64)
+    beam_dt = np.zeros(n) if scans.time_increment_s is None else scans.time_increment_s[picked]
     scanner = scans.scanner
     t_read = time.perf_counter()
     say(
@@ -615,7 +616,7 @@ def localize_recording(
     track_run, track_cov, track_summary = None, np.zeros((0, 3, 3)), None
     if opts.track:
         track_run, track_cov, track_summary = _track(
-            prepared.localizer, ranges, stamps, odometry, T_out_map, progress
+            prepared.localizer, ranges, stamps, odometry, T_out_map, progress, beam_dt
         )
     t_localize = time.perf_counter()
     if T_out_map is not None:  # every pose written in the frame of the map the robot uses
@@ -713,11 +714,13 @@ def _track(
     odometry: NDArray[np.float64] | None,
     T_out_map: NDArray[np.float64] | None,
     progress: bool,
+    beam_dt_s: NDArray[np.float64],
 ) -> tuple[Any, NDArray[np.float64], dict[str, Any]]:
     """The tracker over the scans in time order (``--track``): its run in the scans' own order
     with the poses in the output frame, the covariance of each new fix (the refinement's at
     the tracked pose, rotated alike), and summary.json's ``track`` (the motion used, the time
-    to the first fix, the states)."""
+    to the first fix, the states). ``beam_dt_s`` ``(N,)``: each scan's ``time_increment``, by
+    which the tracker de-skews it with the motion."""
     from dataclasses import replace
 
     from tqdm import tqdm
@@ -728,9 +731,15 @@ def _track(
     order = np.argsort(stamps, kind="stable")
     odo = None if odometry is None else odometry[order]
     with tqdm(total=len(order), unit="scan", desc="track", disable=not progress, leave=False) as bar:
-        run = track_scans(loc, ranges[order], odometry=odo, progress=bar)
+        run = track_scans(
+            loc, ranges[order], odometry=odo, progress=bar,
+            beam_dt_s=beam_dt_s[order], stamps_ns=stamps[order],
+        )
+    skewed = (beam_dt_s[order] != 0) & np.isfinite(run.motion).all(axis=1)
+    skewed[:1] = False
     summary = {
         "motion": run.motion_source,
+        "deskewed_scans": int(skewed.sum()),  # by time_increment, where the motion was known
         "first_fix": run.first_fix(stamps[order]),
         "fixes": int(run.fixed_now.sum()),
         "lost": run.states.count("lost"),

@@ -45,6 +45,7 @@ from mapkit.errors import UsageError
 from mapkit.geometry import se2_compose, se2_inverse, wrap_angle
 from mapkit.localize.decide import same_place
 from mapkit.localize.pipeline import MapLocalizer
+from mapkit.localize.scan_deskew import deskew_ranges
 
 __all__ = [
     "MOTIONS", "STATES", "Track", "TrackRun", "TrackStep", "Tracker", "TrackerOptions",
@@ -435,12 +436,18 @@ def track_scans(
     motion: ArrayLike | None = None,
     options: TrackerOptions | None = None,
     progress: object | None = None,
+    beam_dt_s: ArrayLike | None = None,
+    stamps_ns: ArrayLike | None = None,
 ) -> TrackRun:
     """Run the :class:`Tracker` over scans ``(N, B)`` in time order from a cold start.
 
     ``odometry``: ``(N, 3)`` ``T_odom_base`` at the scans (NaN where unknown); else
     ``motion``: ``(N, 3)`` scan-to-scan motions already computed (:func:`scan_motions`);
     else they are computed here. ``progress``: a tqdm bar (updated once per scan) or ``None``.
+    ``beam_dt_s`` (``(N,)`` or one number: each scan's ``time_increment``) and ``stamps_ns``
+    ``(N,)``: each scan is de-skewed (:func:`~mapkit.localize.scan_deskew.deskew_ranges`) by the
+    motion before it taken as the velocity during it (what a robot knows live; no motion: as
+    it is).
     """
     r = np.asarray(ranges_m, dtype=np.float64)
     n = int(r.shape[0])
@@ -454,9 +461,20 @@ def track_scans(
     else:
         u_all = scan_motions(loc, r) if motion is None else np.asarray(motion, dtype=np.float64).reshape(n, 3)
         source = "scan"
+    beam_dt = np.zeros(n) if beam_dt_s is None else np.asarray(beam_dt_s, dtype=np.float64)
+    beam_dt = np.broadcast_to(beam_dt, (n,))
+    if np.any(beam_dt != 0) and stamps_ns is None:
+        raise UsageError("track_scans: de-skewing by time_increment needs the scans' stamps")
+    t_s = np.zeros(n) if stamps_ns is None else np.asarray(stamps_ns, dtype=np.int64).reshape(n) / 1e9
+    T_bl = loc.scanner.T_base_laser.as_array()
+    angles = np.asarray(loc.scanner.angles_rad, dtype=np.float64)
     for i in range(n):
         u = u_all[i] if i > 0 and np.all(np.isfinite(u_all[i])) else None
-        st = tr.step(r[i], u, from_scans=source == "scan")
+        ri = r[i]
+        if u is not None and beam_dt[i] != 0:  # the laser's motion during this scan, as before it
+            u_laser = se2_compose(se2_compose(se2_inverse(T_bl), u), T_bl)
+            ri = deskew_ranges(ri, angles, float(beam_dt[i]), u_laser, float(t_s[i] - t_s[i - 1]))
+        st = tr.step(ri, u, from_scans=source == "scan")
         states.append(st.state)
         poses[i], score[i], fixed_now[i] = st.pose, st.evidence, st.fixed_now
         if progress is not None:

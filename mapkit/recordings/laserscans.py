@@ -224,6 +224,9 @@ class Scans:
     """Where ``scanner.T_base_laser`` came from: ``"/tf_static"``, ``"constant /tf"``, ``"same
     frame"`` (the base frame is the laser's); ``None`` when the recording has no transform from
     the base frame asked for to the laser (the mount is then the identity: the laser is the base)."""
+    time_increment_s: NDArray[np.float64] | None = field(default=None, repr=False)
+    """``(N,)`` each scan's ``time_increment``: seconds between beams (beam ``j`` at
+    ``stamp + j * time_increment``; 0: the driver does not say). ``None``: not read."""
 
     def __len__(self) -> int:
         return int(self.stamp_ns.shape[0])
@@ -287,6 +290,7 @@ def read_scans(
         want = None
         stamps: list[int] = []
         logs: list[int] = []
+        beam_dt: list[float] = []
         rows: list[NDArray[np.float32]] = []
         with tqdm(total=total, unit="scan", desc="read scans", disable=not progress, leave=False) as bar:
             for _c, log_time_ns, msg in decoded_messages(reader, p, conns):
@@ -301,6 +305,7 @@ def read_scans(
                     )
                 stamps.append(header_stamp_ns(msg.header.stamp))
                 logs.append(int(log_time_ns))
+                beam_dt.append(float(msg.time_increment))
                 rows.append(np.asarray(msg.ranges, dtype=np.float32))
                 bar.update(1)
     ranges = np.stack(rows) if rows else np.zeros((0, first.count), np.float32)
@@ -310,4 +315,6 @@ def read_scans(
     source: Literal["header", "log_time"] = "header"
     if stamp.size and not stamp.any():
         stamp, source = log.copy(), "log_time"
-    return Scans(chosen, first.frame_id, model, stamp, log, ranges, source, mount_from)
+    beam_dt_s = np.asarray(beam_dt, dtype=np.float64)
+    beam_dt_s[~np.isfinite(beam_dt_s)] = 0.0
+    return Scans(chosen, first.frame_id, model, stamp, log, ranges, source, mount_from, beam_dt_s)

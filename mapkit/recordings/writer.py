@@ -128,6 +128,7 @@ def write_recording(
     progress: Callable[[int], None] | None = None,
     custom_data: dict[str, str] | None = None,
     ground_truth_map: OccupancyMap | None = None,
+    time_increment_s: float = 0.0,
 ) -> Path:
     """Write a robot run as one bare MCAP file (ROS 2, CDR, the way ``intel.mcap`` is stored).
 
@@ -136,7 +137,9 @@ def write_recording(
     * ``/scan``: ``sensor_msgs/LaserScan`` in ``laser_frame``, ``ranges_m[i]`` (``(N, B)``,
       written as given: encode no returns first, :meth:`ScannerModel.encode_no_return`),
       beam geometry from :func:`laserscan_geometry`, ``scan_time`` = ``scan_period_s``,
-      ``time_increment`` 0 (every beam from the same pose);
+      ``time_increment`` = ``time_increment_s`` (0: every beam from the same pose; else beam
+      ``j`` was taken ``j * time_increment_s`` after the stamp, and ``ranges_m`` should be
+      what a moving scanner read so);
     * ``/ground_truth``: ``geometry_msgs/PoseStamped`` in ``map_frame``, ``T_map_base[i]``
       (``(N, 3)``, the pose of ``base_frame``; read it back as the laser's pose with
       :func:`~mapkit.recordings.trajectories.read_ground_truth`);
@@ -257,7 +260,7 @@ def write_recording(
                     angle_min=geometry.angle_min_rad,
                     angle_max=geometry.angles_rad[-1],
                     angle_increment=inc,
-                    time_increment=0.0,
+                    time_increment=float(time_increment_s),
                     scan_time=period,
                     range_min=geometry.range_min_m,
                     range_max=geometry.range_max_m,
