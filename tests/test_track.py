@@ -170,6 +170,42 @@ def test_a_healthy_fix_searches_less_often_and_stays_right(world: tuple[Occupanc
         assert math.hypot(*(steps[i].pose[:2] - poses[i, :2])) < 0.25
 
 
+def test_a_healthy_fix_looks_for_rivals_near_its_heading_and_a_kidnap_everywhere(
+    world: tuple[OccupancyMap, MapLocalizer],
+) -> None:
+    m, loc = world
+    before = _drive([(117.5, 58), (117.5, 75), (40, 75)])
+    after = _drive([(192, 30), (192.5, 58), (192.5, 75), (215, 75)])
+    poses = np.vstack([before, after])
+    scans = _scans(m, poses, seed=3)
+    motions = _odometry(poses, seed=4)
+    k = len(before)
+    motions[k - 1] = np.array([0.2, 0.0, 0.0])  # the kidnap: odometry saw a small step
+    yaws: list[float | None] = []
+    propose = loc.proposer.propose
+
+    def seen(pts: np.ndarray, yaw: float | None, r: np.ndarray | None = None) -> np.ndarray:
+        yaws.append(yaw)
+        return propose(pts, yaw, r)
+
+    loc.proposer.propose = seen  # type: ignore[method-assign]
+    try:
+        tr = Tracker(loc)
+        steps, asked = [], []
+        for s, u in zip(scans, [None, *motions], strict=True):
+            steps.append(tr.step(s, u))
+            asked.append(yaws[-1] if yaws else None)
+    finally:
+        loc.proposer.propose = propose  # type: ignore[method-assign]
+    states = [s.state for s in steps]
+    healthy = [i for i in range(1, k) if states[i - 1] == "fixed" and states[i] == "fixed"]
+    assert healthy and all(asked[i] is not None for i in healthy)  # near the fix's heading
+    for i in healthy:
+        assert abs(wrap_angle(asked[i] - poses[i, 2])) < math.radians(5)  # type: ignore[operator]
+    assert asked[k] is None  # the prediction no longer explains the scan: every heading
+    assert "lost" in states[k : k + 3], states[k:]
+
+
 def test_a_track_keeps_where_the_motion_puts_it_unless_another_place_is_clearly_better(
     world: tuple[OccupancyMap, MapLocalizer],
 ) -> None:

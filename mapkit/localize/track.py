@@ -76,6 +76,11 @@ class TrackerOptions:
             ``confident_score``, the motion is known), the global search runs on every
             ``search_every``-th scan only, the fix's prediction refined on the others.
         lost_after: scans in a row a fixed track must fail before ``lost``.
+        narrow_search: on a scan the fix's refined prediction explains (the rule's
+            ``confident_score``, the fix healthy, the motion known), the search for rivals looks
+            only near the fix's heading (the proposal stage's known-heading window) instead of
+            at every heading; any other scan gets the search over every heading, so a kidnap,
+            whose prediction no longer explains the scan, is searched for everywhere.
         switch_gap: a track continues with its own refined prediction (where the motion says
             it is) unless another candidate inside its gate scores more than this above it
             (measured on Intel, the whole recording tracked: 3 wrong ``fixed`` scans at 0, 1 at
@@ -91,6 +96,7 @@ class TrackerOptions:
     lost_after: int = 2
     search_every: int = 1
     switch_gap: float = 0.05
+    narrow_search: bool = True
 
     def __post_init__(self) -> None:
         for name in ("gate_m", "gate_per_m", "gate_yaw_rad", "scan_gate_m", "unknown_gate_m", "switch_gap"):
@@ -174,23 +180,29 @@ class Tracker:
             gate = max(gate, o.scan_gate_m)
         from mapkit.localize.correlative import TooFewPoints
 
-        f = self._fixed
-        healthy = (
-            self.state == "fixed" and self._fails == 0 and f is not None and u is not None
-            and math.isfinite(f.score) and f.score >= rule.confident_score
-        )  # fmt: skip
-        search = not healthy or self.k % o.search_every == 0
-        try:  # the scan's own proposals: rivals of a fix, and the way back after a slip
-            proposals = loc.proposer.propose(pts, None, r) if search else np.zeros((0, 3))
-        except TooFewPoints:
-            proposals = np.zeros((0, 3))
         T_bl = loc.scanner.T_base_laser.as_array()
         pred_laser = se2_compose(np.asarray(preds).reshape(-1, 3), T_bl) if preds else np.zeros((0, 3))
-        cand = np.concatenate([pred_laser, proposals], axis=0)
-        if cand.shape[0] == 0:
+        poses, scores = loc.refine_and_score(r, pts, pred_laser)[:2]  # the predictions first
+        f = self._fixed
+        i_f = next((i for i, t in enumerate(self.tracks) if t is f), None)
+        healthy = (
+            self.state == "fixed" and self._fails == 0 and i_f is not None and u is not None
+            and bool(np.isfinite(scores[i_f])) and float(scores[i_f]) >= rule.confident_score
+        )  # fmt: skip
+        yaw = None  # the global search, every heading
+        if healthy and o.narrow_search:  # a fix that explains this scan: rivals near its heading
+            yaw = float(pred_laser[i_f, 2])
+        search = not healthy or self.k % o.search_every == 0
+        try:  # the scan's own proposals: rivals of a fix, and the way back after a slip
+            proposals = loc.proposer.propose(pts, yaw, r) if search else np.zeros((0, 3))
+        except TooFewPoints:
+            proposals = np.zeros((0, 3))
+        if proposals.shape[0]:
+            more_poses, more_scores = loc.refine_and_score(r, pts, proposals)[:2]
+            poses, scores = np.concatenate([poses, more_poses]), np.concatenate([scores, more_scores])
+        if poses.shape[0] == 0:
             self._predict_only(u)
             return self._result(self.state, self._fixed, fixed_now=False)
-        poses, scores = loc.refine_and_score(r, pts, cand)[:2]  # no decision needed here
         self._associate(preds, poses, scores, gate, rule.min_score)
         return self._decide(r)
 
