@@ -190,7 +190,7 @@ def test_a_healthy_fix_looks_for_rivals_near_its_heading_and_a_kidnap_everywhere
 
     loc.proposer.propose = seen  # type: ignore[method-assign]
     try:
-        tr = Tracker(loc)
+        tr = Tracker(loc, TrackerOptions(full_search_every=5))
         steps, asked = [], []
         for s, u in zip(scans, [None, *motions], strict=True):
             steps.append(tr.step(s, u))
@@ -199,9 +199,12 @@ def test_a_healthy_fix_looks_for_rivals_near_its_heading_and_a_kidnap_everywhere
         loc.proposer.propose = propose  # type: ignore[method-assign]
     states = [s.state for s in steps]
     healthy = [i for i in range(1, k) if states[i - 1] == "fixed" and states[i] == "fixed"]
-    assert healthy and all(asked[i] is not None for i in healthy)  # near the fix's heading
-    for i in healthy:
+    near = [i for i in healthy if asked[i] is not None]  # near the fix's heading
+    assert len(near) >= 0.6 * len(healthy) > 0, (len(near), len(healthy))
+    for i in near:
+        assert (i + 1) % 5 != 0  # every 5th scan searches every heading
         assert abs(wrap_angle(asked[i] - poses[i, 2])) < math.radians(5)  # type: ignore[operator]
+    assert any(asked[i] is None for i in healthy if (i + 1) % 5 == 0)
     assert asked[k] is None  # the prediction no longer explains the scan: every heading
     assert "lost" in states[k : k + 3], states[k:]
 
@@ -233,6 +236,8 @@ def test_bad_tracker_options_are_refused() -> None:
         TrackerOptions(search_every=0)
     with pytest.raises(UsageError, match="switch_gap"):
         TrackerOptions(switch_gap=math.nan)
+    with pytest.raises(UsageError, match="full_search_every"):
+        TrackerOptions(full_search_every=0)
 
 
 # -------------------------------------------------------------- recordings and the command

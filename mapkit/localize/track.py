@@ -76,11 +76,16 @@ class TrackerOptions:
             ``confident_score``, the motion is known), the global search runs on every
             ``search_every``-th scan only, the fix's prediction refined on the others.
         lost_after: scans in a row a fixed track must fail before ``lost``.
-        narrow_search: on a scan the fix's refined prediction explains (the rule's
-            ``confident_score``, the fix healthy, the motion known), the search for rivals looks
-            only near the fix's heading (the proposal stage's known-heading window) instead of
-            at every heading; any other scan gets the search over every heading, so a kidnap,
-            whose prediction no longer explains the scan, is searched for everywhere.
+        full_search_every: on a scan the fix's refined prediction explains (it scores the
+            rule's ``confident_score`` and no more than ``score_drop`` below the fix's score on
+            the scan before; the fix healthy, the motion known), the search for rivals looks
+            only near the fix's heading (the proposal stage's known-heading window), except on
+            every ``full_search_every``-th scan; any other scan gets the search over every
+            heading. A kidnap into a look-alike place, whose prediction still explains the scan,
+            is found by the full searches (1: every scan searches every heading). Measured on
+            Intel, the whole recording tracked on one thread: 1: 910 full searches, 30 ms a scan;
+            8: 177 full, 9.3 ms; the same wrong and lost scans.
+        score_drop: see ``full_search_every``.
         switch_gap: a track continues with its own refined prediction (where the motion says
             it is) unless another candidate inside its gate scores more than this above it
             (measured on Intel, the whole recording tracked: 3 wrong ``fixed`` scans at 0, 1 at
@@ -96,14 +101,18 @@ class TrackerOptions:
     lost_after: int = 2
     search_every: int = 1
     switch_gap: float = 0.05
-    narrow_search: bool = True
+    full_search_every: int = 8
+    score_drop: float = 0.1
 
     def __post_init__(self) -> None:
-        for name in ("gate_m", "gate_per_m", "gate_yaw_rad", "scan_gate_m", "unknown_gate_m", "switch_gap"):
+        for name in (
+            "gate_m", "gate_per_m", "gate_yaw_rad", "scan_gate_m", "unknown_gate_m", "switch_gap",
+            "score_drop",
+        ):  # fmt: skip
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise UsageError(f"tracker: {name} must be a finite number >= 0, got {v!r}")
-        for name in ("max_tracks", "lost_after", "search_every"):
+        for name in ("max_tracks", "lost_after", "search_every", "full_search_every"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise UsageError(f"tracker: {name} must be a whole number >= 1, got {v!r}")
@@ -185,12 +194,13 @@ class Tracker:
         poses, scores = loc.refine_and_score(r, pts, pred_laser)[:2]  # the predictions first
         f = self._fixed
         i_f = next((i for i, t in enumerate(self.tracks) if t is f), None)
+        s_f = float(scores[i_f]) if i_f is not None else math.nan
         healthy = (
-            self.state == "fixed" and self._fails == 0 and i_f is not None and u is not None
-            and bool(np.isfinite(scores[i_f])) and float(scores[i_f]) >= rule.confident_score
+            self.state == "fixed" and self._fails == 0 and f is not None and u is not None
+            and math.isfinite(s_f) and s_f >= rule.confident_score and not s_f < f.score - o.score_drop
         )  # fmt: skip
         yaw = None  # the global search, every heading
-        if healthy and o.narrow_search:  # a fix that explains this scan: rivals near its heading
+        if healthy and self.k % o.full_search_every != 0:  # rivals near the fix's heading
             yaw = float(pred_laser[i_f, 2])
         search = not healthy or self.k % o.search_every == 0
         try:  # the scan's own proposals: rivals of a fix, and the way back after a slip
