@@ -218,12 +218,12 @@ def test_a_track_keeps_where_the_motion_puts_it_unless_another_place_is_clearly_
     for rival, expect in ((0.90, 0), (0.95, 1)):
         t = Track(pred.copy(), 0.9)
         tr = Tracker(loc, TrackerOptions(switch_gap=0.05), tracks=[t])
-        tr._associate([pred], poses, np.array([0.87, rival]), 1.5, 0.25)
+        tr._associate([pred], poses, np.array([0.87, rival]), 1.5, 0.5, 0.25)
         assert np.allclose(t.pose, poses[expect]), (rival, t.pose)
         assert t.score == pytest.approx([0.87, rival][expect])
     t = Track(pred.copy(), 0.9)
     tr = Tracker(loc, TrackerOptions(switch_gap=0.0), tracks=[t])
-    tr._associate([pred], poses, np.array([0.87, 0.90]), 1.5, 0.25)  # 0: the best score in the gate
+    tr._associate([pred], poses, np.array([0.87, 0.90]), 1.5, 0.5, 0.25)  # 0: the best score in the gate
     assert np.allclose(t.pose, poses[1])
 
 

@@ -67,7 +67,8 @@ class TrackerOptions:
     Attributes:
         gate_m: a track continues with a candidate this far (m) from its prediction, plus
             ``gate_per_m`` of the distance the motion moved it (odometry drifts with distance).
-        gate_yaw_rad: ... and this much of heading.
+        gate_yaw_rad: ... and this much of heading (any heading when the motion is unknown:
+            CSAIL turns up to 0.9 rad between scans, where scan-to-scan matching fails).
         scan_gate_m: the gate when the motion comes from scan-to-scan matching, whose rare
             mistakes slide a scan a metre along a corridor (odometry's are small and smooth).
         unknown_gate_m: the gate when the motion is unknown (``None``).
@@ -213,7 +214,8 @@ class Tracker:
         if poses.shape[0] == 0:
             self._predict_only(u)
             return self._result(self.state, self._fixed, fixed_now=False)
-        self._associate(preds, poses, scores, gate, rule.min_score)
+        gate_yaw = o.gate_yaw_rad if u is not None else math.pi  # unknown motion: any turn
+        self._associate(preds, poses, scores, gate, gate_yaw, rule.min_score)
         return self._decide(r)
 
     # -- the stages -------------------------------------------------------------------
@@ -229,6 +231,7 @@ class Tracker:
         poses: NDArray[np.float64],
         scores: NDArray[np.float64],
         gate_m: float,
+        gate_yaw_rad: float,
         min_score: float,
     ) -> None:
         o, rule = self.options, self.loc.options.rule
@@ -239,7 +242,7 @@ class Tracker:
             t, p = self.tracks[i], preds[i]
             d = np.hypot(poses[:, 0] - p[0], poses[:, 1] - p[1])
             dyaw = np.abs(wrap_angle(poses[:, 2] - p[2]))
-            inside = ok & ~claimed & (d <= gate_m) & (dyaw <= o.gate_yaw_rad)
+            inside = ok & ~claimed & (d <= gate_m) & (dyaw <= gate_yaw_rad)
             if inside.any():
                 j = int(np.flatnonzero(inside)[np.argmax(scores[inside])])
                 if o.switch_gap > 0 and inside[i] and scores[j] - scores[i] < o.switch_gap:
