@@ -209,6 +209,32 @@ def test_a_healthy_fix_looks_for_rivals_near_its_heading_and_a_kidnap_everywhere
     assert "lost" in states[k : k + 3], states[k:]
 
 
+def test_a_fix_survives_a_scan_match_turned_90_degrees_and_an_unknown_motion_at_a_turn(
+    world: tuple[OccupancyMap, MapLocalizer],
+) -> None:
+    m, loc = world
+    poses = _drive([(117, 30), (117.5, 58), (117.5, 75), (40, 75), (20, 75), (20, 60)])
+    scans = _scans(m, poses, seed=1)
+    motions: list[np.ndarray | None] = list(relative_motion(poses[:-1], poses[1:]))
+    first = next(i for i, s in enumerate(_run(loc, scans, motions)) if s.state == "fixed")  # type: ignore[arg-type]
+    turn = [i for i in range(1, len(poses)) if abs(wrap_angle(poses[i, 2] - poses[i - 1, 2])) > 1.0][-1]
+    bad = first + 2
+    assert bad < turn - 2, (first, turn)
+    u = motions[bad - 1]
+    assert u is not None
+    motions[bad - 1] = u + np.array([0.0, 0.0, math.pi / 2])  # scan matching turned it 90 degrees
+    motions[turn - 1] = None  # and failed at the corner (a 90 degree turn)
+    tr = Tracker(loc, TrackerOptions())
+    steps = [tr.step(s, mu, from_scans=True) for s, mu in zip(scans, [None, *motions], strict=True)]
+    states = [s.state for s in steps]
+    assert "lost" not in states[first:], states[first:]
+    assert states[bad] == "searching"  # the fix continued outside the motion's gate: not sure here
+    assert states[turn] == "fixed" and all(s == "fixed" for s in states[bad + 1 :]), states
+    for i in range(first, len(states)):
+        if states[i] == "fixed":
+            assert math.hypot(*(steps[i].pose[:2] - poses[i, :2])) < 0.25
+
+
 def test_a_track_keeps_where_the_motion_puts_it_unless_another_place_is_clearly_better(
     world: tuple[OccupancyMap, MapLocalizer],
 ) -> None:

@@ -126,6 +126,7 @@ class Track:
     pose: NDArray[np.float64]  # (3,) T_map_base
     score: float  # the latest scan's score at the pose
     misses: int = 0
+    slipped: bool = False  # it continued outside its motion's gate (the slip gate)
     z_sum: float = 0.0  # sum of per-scan leads while it was the best track
     z_n: int = 0
 
@@ -215,7 +216,8 @@ class Tracker:
             self._predict_only(u)
             return self._result(self.state, self._fixed, fixed_now=False)
         gate_yaw = o.gate_yaw_rad if u is not None else math.pi  # unknown motion: any turn
-        self._associate(preds, poses, scores, gate, gate_yaw, rule.min_score)
+        slip = o.unknown_gate_m if u is not None and from_scans else 0.0
+        self._associate(preds, poses, scores, gate, gate_yaw, rule.min_score, slip)
         return self._decide(r)
 
     # -- the stages -------------------------------------------------------------------
@@ -233,7 +235,12 @@ class Tracker:
         gate_m: float,
         gate_yaw_rad: float,
         min_score: float,
+        slip_gate_m: float = 0.0,
     ) -> None:
+        """Each track continues with the best candidate inside its gate: within ``gate_m`` and
+        ``gate_yaw_rad`` of its prediction or, with ``slip_gate_m`` > 0 (a motion from scan
+        matching, which now and then turns a scan 90 degrees or slides it a metre), within
+        that distance of where it was, at any heading."""
         o, rule = self.options, self.loc.options.rule
         ok = np.all(np.isfinite(poses), axis=1) & np.isfinite(scores) & (scores >= min_score)
         claimed = np.zeros(poses.shape[0], dtype=bool)
@@ -242,24 +249,33 @@ class Tracker:
             t, p = self.tracks[i], preds[i]
             d = np.hypot(poses[:, 0] - p[0], poses[:, 1] - p[1])
             dyaw = np.abs(wrap_angle(poses[:, 2] - p[2]))
-            inside = ok & ~claimed & (d <= gate_m) & (dyaw <= gate_yaw_rad)
+            by_motion = (d <= gate_m) & (dyaw <= gate_yaw_rad)
+            gated = by_motion.copy()
+            if slip_gate_m > 0:
+                gated |= np.hypot(poses[:, 0] - t.pose[0], poses[:, 1] - t.pose[1]) <= slip_gate_m
+            inside = ok & ~claimed & gated
             if inside.any():
                 j = int(np.flatnonzero(inside)[np.argmax(scores[inside])])
                 if o.switch_gap > 0 and inside[i] and scores[j] - scores[i] < o.switch_gap:
                     j = i  # the refined prediction: the motion says it is here
                 claimed[j] = True
-                t.pose, t.score, t.misses = poses[j].copy(), float(scores[j]), 0
+                t.pose, t.score, t.misses, t.slipped = poses[j].copy(), float(scores[j]), 0, not by_motion[j]
             else:
-                t.pose, t.score, t.misses = p.copy(), math.nan, t.misses + 1
+                t.pose, t.score, t.misses, t.slipped = p.copy(), math.nan, t.misses + 1, False
         self.tracks = [t for t in self.tracks if t.misses < 2]
         for j in np.flatnonzero(ok & ~claimed)[np.argsort(-scores[ok & ~claimed], kind="stable")]:
             if not self._near_a_track(poses[j]):
                 self.tracks.append(Track(poses[j].copy(), float(scores[j])))
-        # merge tracks that landed on one place: keep the one with the most evidence
+        # merge tracks that landed on one place: keep the fix, else the one with the most evidence
         kept: list[Track] = []
-        for t in sorted(self.tracks, key=lambda t: (-t.evidence, -_finite(t.score))):
-            if not (kept and same_place(np.stack([q.pose for q in kept]), t.pose, rule).any()):
+        for t in sorted(self.tracks, key=lambda t: (t is not self._fixed, -t.evidence, -_finite(t.score))):
+            same = same_place(np.stack([q.pose for q in kept]), t.pose, rule) if kept else np.zeros(0, bool)
+            if not same.any():
                 kept.append(t)
+            elif kept[int(np.argmax(same))] is self._fixed:  # the fix keeps the stronger evidence
+                f = kept[int(np.argmax(same))]
+                if t.evidence > f.evidence:
+                    f.z_sum, f.z_n = t.z_sum, t.z_n
         kept.sort(key=lambda t: -_finite(t.score))
         self.tracks = kept[: o.max_tracks]
 
@@ -288,7 +304,7 @@ class Tracker:
             rival: Track | None = None
             if alive:
                 assert f is not None
-                failing = f.score < rule.min_score
+                failing = f.score < rule.min_score or f.slipped  # a jump: not sure on this scan
                 rivals = [t for t in live if t is not f and t.score >= f.score + rule.ambiguity_gap]
                 if rivals:  # another place explains this scan clearly better: not sure now
                     rival, failing = max(rivals, key=lambda t: t.score), True
