@@ -182,6 +182,23 @@ def measure(
         s = loc.scorer.score(r[k][None], np.stack([pose, gt[k]])[None])[0]
         return bool(s[1] < s[0] - GT_WORSE_BY)
 
+    # the whole recording from its first scan: the steady state (most scans fixed)
+    t0 = time.perf_counter()
+    whole = run_on(np.arange(n), np.vstack([np.full((1, 3), np.nan), motion[1:]]))
+    whole_s = time.perf_counter() - t0
+    w_fixed = np.array([st == "fixed" for st in whole.states])
+    w_wrong = np.flatnonzero(w_fixed & ~_right(whole.poses, gt) & ok_gt)
+    whole_sum = {
+        "ms_per_scan_one_thread": 1e3 * whole_s / n,
+        "scans_per_s": n / whole_s,
+        "fixed": int(w_fixed.sum()),
+        "lost_spells": whole.states.count("lost"),
+        "wrong_fixed_scans": [int(k) for k in w_wrong],
+        "wrong_fixed_scans_at_suspect_ground_truth": [
+            int(k) for k in w_wrong if suspect(int(k), whole.poses[k])
+        ],
+    }
+
     starts = np.linspace(0, n - WINDOW - 1, N_STARTS).astype(int)
     rows: list[dict[str, Any]] = []
     err_cm: list[float] = []
@@ -302,6 +319,7 @@ def measure(
         "single_scan_ms_per_scan_2_workers": 1e3 * single_s / n,
         "scan_motion_ms_per_scan": 1e3 * motion_s / n if odometry is None else None,
         "track_ms_per_scan_one_thread": 1e3 * t_track / scans_tracked,
+        "whole_recording": whole_sum,
         "starts": {"track": track_sum, "single_scan": single_sum, "per_start": rows},
         "tracked_error_once_fixed": {
             "median_cm": _pct(err_cm, 50),
@@ -323,7 +341,7 @@ def measure(
 
 def say(name: str, res: dict[str, Any]) -> None:
     t, s, k = res["starts"]["track"], res["starts"]["single_scan"], res["kidnaps"]
-    e = res["tracked_error_once_fixed"]
+    e, w = res["tracked_error_once_fixed"], res["whole_recording"]
     print(
         f"{name}: track right {100 * t['right_fix_share']:.1f} % of {t['starts']} starts, "
         f"{t['starts_with_a_wrong_fix']} with a wrong fix "
@@ -334,7 +352,10 @@ def say(name: str, res: dict[str, Any]) -> None:
         f"{k['detected_lost']}/{k['n']} lost (median {k['lost_median_m']}), {k['right_fix_again']} right "
         f"again (median {k['right_fix_median_m']} m), {k['wrong_fix_after_splice']} wrong after; "
         f"error {e['median_cm']:.2f} cm / p99 {e['p99_cm']:.1f} cm / {e['heading_median_deg']:.2f} deg; "
-        f"{res['track_ms_per_scan_one_thread']:.1f} ms a scan",
+        f"{res['track_ms_per_scan_one_thread']:.1f} ms a scan; whole recording: {w['fixed']} of "
+        f"{res['scans']} fixed, {w['lost_spells']} lost, wrong {w['wrong_fixed_scans']} (suspect ground "
+        f"truth {w['wrong_fixed_scans_at_suspect_ground_truth']}), "
+        f"{w['ms_per_scan_one_thread']:.1f} ms a scan",
         flush=True,
     )
 
