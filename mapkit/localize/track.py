@@ -9,13 +9,15 @@ the robot may be), and for every new scan
 1. **predicts** each track by the motion since the previous scan (``T_map_base * u``, ``u``
    the base's relative motion: from odometry, or :func:`scan_motion`, scan-to-scan matching
    with the localizer's correlative search; ``None``: unknown, a wide gate);
-2. **refines and scores** the predictions together with the scan's own proposals (the global
-   search or the network, whatever the localizer proposes) through the localizer's refine and
+2. **refines and scores** the predictions, then the scan's own proposals (the global search or
+   the network, whatever the localizer proposes; near the fix's heading only while the fix is
+   healthy, :attr:`TrackerOptions.full_search_every`) through the localizer's refine and
    score stages;
-3. **associates**: each track continues with the best-scoring refined candidate within its
-   gate (``gate_m`` plus the motion's own uncertainty around the prediction, ``gate_yaw_rad``);
-   candidates no track claims become new tracks; tracks that find nothing twice are dropped,
-   tracks that land on the same place are merged;
+3. **associates**: each track continues with its refined prediction unless another candidate
+   within its gate (``gate_m`` plus the motion's own uncertainty around the prediction,
+   ``gate_yaw_rad``; with scan-matched motion also anywhere within ``unknown_gate_m`` of where
+   it was) scores ``switch_gap`` more; candidates no track claims become new tracks; tracks
+   that find nothing twice are dropped, tracks that land on the same place are merged;
 4. **decides**: the evidence that the best track, not the second, is the place is the
    per-scan lead (:func:`~mapkit.localize.decide.lead_z`, beam by beam on that scan; 0 on a
    scan where the second scores within the rule's ``ambiguity_gap``: twins add no evidence)
@@ -24,7 +26,8 @@ the robot may be), and for every new scan
    (``confident_lead_z``) and the scan scores at least ``confident_score``: the same
    calibration as the single-scan ``confident`` flag, with evidence from several scans. A
    scan on which the fixed track fails (its score under the rule's ``min_score``, or another
-   track scoring more than ``ambiguity_gap`` above it, or the track gone) is said as
+   track scoring more than ``ambiguity_gap`` above it, the track gone, or continued outside
+   its motion's gate) is said as
    ``searching`` (a ``fixed`` scan is one the fix explains best); ``lost_after`` such scans in
    a row make it ``lost`` (kidnapped, or the map changed), and the tracker searches again
    from the scans alone.
