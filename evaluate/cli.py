@@ -51,6 +51,7 @@ _CORRELATIVE_ONLY = (
     ("calibration", "--calibration"),
     ("calibration_scans", "--calibration-scans"),
     ("sensor_profile", "--sensor-profile"),
+    ("index", "--index"),
 )
 
 
@@ -137,6 +138,7 @@ def _cmd(args: argparse.Namespace) -> int:
             window=window,
             allow_trained_scans=args.allow_trained_scans,
             sensor_profile=args.sensor_profile,
+            index=args.index or "auto",
         )
 
     def warn(msg: str) -> None:
@@ -295,6 +297,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="synthetic scans of the map to calibrate the confident rule on, at least 20 (default 400)",
     )
     add_sensor_profile_option(g3, " for the confident rule's calibration scans")
+    g3.add_argument(
+        "--index",
+        metavar="auto|none|FILE",
+        help="start from a map index (mapkit index): auto takes MAP.mapkit-index.npz beside the map when "
+        "it was built for this map, scanner, method, surface and calibration; none calibrates now; a FILE "
+        "must match (default auto)",
+    )
     g3.add_argument(
         "--seed", type=non_negative_int, default=0, help="seed of the calibration scans (default %(default)s)"
     )

@@ -125,6 +125,7 @@ class EvaluateOptions:
     surface: str = "auto"  # refinement surface: "centre", "boundary"; auto: boundary for mapkit simulate
     calibration: Path | None = None  # a saved calibration (default: calibrate now)
     calibration_scans: int = 400  # synthetic scans to calibrate the confident rule on
+    index: str = "auto"  # the map index (mapkit index): auto (beside the map, if its key), none, or a path
     seed: int = 0  # of the calibration scans
     # which scans of the recording: --from, --until, --limit (default every scan)
     window: ScanWindow = field(default_factory=ScanWindow)
@@ -564,6 +565,7 @@ def _localize_staged(
 
     from mapkit.evaluate.metrics import CalibrationFigures, LocalizerDecisions
     from mapkit.localize.calibrate import calibration_options
+    from mapkit.localize.index import find_index, index_key
     from mapkit.localize.setup import prepare_localizer, surface_for
     from mapkit.threads import choose_threads
 
@@ -575,9 +577,14 @@ def _localize_staged(
     what = method if model_path is None else f"{method} ({model_path})"
     tell(f"method  {what}, refinement surface {surface} ({why})")
     threads = choose_threads(opts.threads)
+    key = index_key(
+        m, scanner, method=method, surface=surface, calibration_scans=opts.calibration_scans,
+        seed=opts.seed, sensor_profile=opts.sensor_profile, model=model_path,
+    )  # fmt: skip
+    index = None if opts.index == "none" else find_index(m, opts.index, key, tell)
     cal_opts = (
         None
-        if opts.calibration is not None
+        if opts.calibration is not None or index is not None
         else calibration_options(opts.calibration_scans, opts.seed, opts.sensor_profile, scanner)
     )
     n_cal = cal_opts.n_scans if cal_opts is not None else 0
@@ -594,8 +601,11 @@ def _localize_staged(
             progress=bar_to(bar),
             method=method,
             model=model_path,
+            index=index,
         )
     source = f"loaded from {opts.calibration}" if opts.calibration is not None else "calibrated now"
+    if opts.calibration is None and index is not None:
+        source = "from the map index"
     figures = CalibrationFigures.from_calibration(cal, source)
     tell(
         f"calib   {source} on {cal.n_scans} synthetic scans: {100 * cal.coverage:.1f} % confident at "

@@ -12,8 +12,9 @@ import hashlib
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 from mapkit.errors import OutputExistsError
 
@@ -71,12 +72,18 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     Missing parent directories are created (:func:`make_parent_dirs`). The file gets the
     usual permissions (0o666 minus the umask), not mkstemp's 0o600.
     """
+    atomic_write_with(path, lambda f: f.write(data))
+
+
+def atomic_write_with(path: Path, write: Callable[[BinaryIO], object]) -> None:
+    """:func:`atomic_write_bytes` for a writer that streams into the open file ``write(f)``
+    (a large array file, without holding it in memory twice)."""
     path = Path(path)
     make_parent_dirs(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(data)
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.chmod(tmp, _default_mode())

@@ -17,6 +17,7 @@ from mapkit.cli import (
     fit_sensor,
     generate,
     import_mesh,
+    index,
     info,
     label,
     localizability,
@@ -56,6 +57,7 @@ def build_parser() -> Parser:
     train.add_parser(sub)
     export.add_parser(sub)
     localize.add_parser(sub)
+    index.add_parser(sub)
     fit_sensor.add_parser(sub)
     label.add_parser(sub)
     localizability.add_parser(sub)

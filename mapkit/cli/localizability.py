@@ -81,6 +81,7 @@ def _cmd(args: argparse.Namespace) -> int:
     from mapkit.fileio import atomic_directory, check_writable
     from mapkit.formats import json_safe
     from mapkit.localize.calibrate import CalibrationOptions
+    from mapkit.localize.index import find_index, index_key
     from mapkit.localize.localizability import (
         LocalizabilityOptions,
         against_recording_png,
@@ -91,6 +92,7 @@ def _cmd(args: argparse.Namespace) -> int:
         worst_regions,
         wrong_scans,
     )
+    from mapkit.localize.refine import Surface
     from mapkit.localize.run import check_proposer_model
     from mapkit.localize.setup import prepare_localizer
     from mapkit.occupancy.occmap import load_map
@@ -147,14 +149,20 @@ def _cmd(args: argparse.Namespace) -> int:
         cal_opts = dataclasses.replace(cal_opts, effects=effects)
     say(f"map     {map_path}: {m.grid.shape[1]} x {m.grid.shape[0]} cells of {m.resolution_m:g} m")
     say(f"scanner {scanner.name}: {scanner.beam_count} beams, {scanner.range_max_m:g} m")
+    surface: Surface = "centre" if args.surface == "centre" else "boundary"
+    key = index_key(
+        m, scanner, method=args.method, surface=surface, calibration_scans=args.calibration_scans,
+        seed=args.seed, sensor_profile=args.sensor_profile, model=args.model,
+    )  # fmt: skip
+    index = None if args.index == "none" else find_index(m, args.index, key, say)
     with tqdm(
-        total=args.calibration_scans, unit="scan", desc="calibrate", disable=args.quiet, leave=False
-    ) as bar:
+        total=args.calibration_scans, unit="scan", desc="calibrate", disable=args.quiet or index is not None,
+        leave=False,
+    ) as bar:  # fmt: skip
         loc, cal = prepare_localizer(
-            m, scanner, surface="centre" if args.surface == "centre" else "boundary",
-            calibration_options=cal_opts,
+            m, scanner, surface=surface, calibration_options=cal_opts,
             workers=workers, progress=bar_to(bar), method=args.method,
-            model=args.model,
+            model=args.model, index=index,
         )  # fmt: skip
     say(f"calib   {100 * cal.coverage:.1f} % confident at {100 * cal.precision:.1f} % on {cal.n_scans} scans")
     with tqdm(unit="scan", desc="localize", disable=args.quiet, leave=False) as bar:
@@ -258,6 +266,11 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
     g.add_argument("--surface", choices=["centre", "boundary"], default="boundary",
                    help="refinement surface: boundary (scans raycast by mapkit, the default here) or centre")  # fmt: skip
     g.add_argument("--calibration-scans", type=positive_int, default=400, metavar="N", help="(default 400)")
+    g.add_argument(
+        "--index", default="auto", metavar="auto|none|FILE",
+        help="start from a map index (mapkit index) built for this map, scanner and calibration (default auto: "
+        "MAP.mapkit-index.npz beside the map when it matches)",
+    )  # fmt: skip
     g.add_argument(
         "--errors", type=Path, metavar="CSV",
         help="evaluate's errors.csv of a real recording to compare with (also predicts at its poses; "

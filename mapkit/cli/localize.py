@@ -27,6 +27,7 @@ EXAMPLES = """examples:
   mapkit localize intel.mcap --map intel_clean.yaml --until 120s -o out/first # the first two minutes
   mapkit localize intel.mcap --map intel_clean.yaml --from 0.5 --limit 20 -o try/  # 20 scans after half-way
   mapkit localize intel.mcap --map intel_clean.yaml --calibration out/intel/calibration.json -o out/again
+  mapkit index intel_clean.yaml --scanner-from intel.mcap && mapkit localize intel.mcap --map intel_clean.yaml
   mapkit localize robot_bag/ --scan-topic /scan_front --base-frame base_footprint --threads 2 -o out/
   mapkit localize intel.mcap --map intel_clean.yaml --method net --model intel_full.pt -o out/net
   mapkit localize intel.mcap --map intel_clean.yaml --method hybrid --model intel_full.pt -o out/hybrid
@@ -64,6 +65,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         initialpose=args.initialpose,
         track=args.track,
         motion=args.motion,
+        index=args.index,
     )
     map_path = given_or_recorded(args.map, ("clean_map",), "map", "mapkit localize BAG --map map_clean.yaml")
     out: Path = args.output if args.output is not None else default_output(args.bag)
@@ -196,4 +198,12 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         "(default %(default)s)",
     )
     add_sensor_profile_option(g2, " for the confident rule's calibration scans")
+    g2.add_argument(
+        "--index",
+        default="auto",
+        metavar="auto|none|FILE",
+        help="start from a map index (mapkit index): auto takes MAP.mapkit-index.npz beside the map "
+        "when it was built for this map, scanner, method, surface and calibration (one that was not "
+        "is said and not used); none builds and calibrates now; a FILE must match (default %(default)s)",
+    )
     p.set_defaults(func=_cmd_localize)

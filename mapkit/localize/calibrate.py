@@ -171,8 +171,13 @@ class Calibration:
             raise MapkitError(f"{p}: no such calibration file") from None
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
             raise MapkitError(f"{p}: not a mapkit calibration file ({err})") from None
+        return cls.from_dict(data, str(p))
+
+    @classmethod
+    def from_dict(cls, data: Any, where: str) -> Calibration:
+        """A calibration from :meth:`as_dict`'s dictionary (``where``: named in the errors)."""
         if not isinstance(data, dict) or data.get("format") != _FORMAT:
-            raise MapkitError(f"{p}: not a mapkit calibration file (format {_FORMAT} expected)")
+            raise MapkitError(f"{where}: not a mapkit calibration (format {_FORMAT} expected)")
         try:
             body = {k: v for k, v in data.items() if k != "format"}
             body["rule"] = DecisionRule.from_dict(body["rule"])
@@ -180,7 +185,7 @@ class Calibration:
                 body["fallback_rule"] = DecisionRule.from_dict(body["fallback_rule"])
             return cls(**body)
         except (KeyError, TypeError, UsageError) as err:
-            raise MapkitError(f"{p}: damaged calibration file ({err})") from None
+            raise MapkitError(f"{where}: damaged calibration ({err})") from None
 
 
 def scanner_sha256(scanner: ScannerModel) -> str:

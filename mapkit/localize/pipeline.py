@@ -49,7 +49,8 @@ from mapkit.occupancy.occmap import OccupancyMap
 from mapkit.scans.scanner import ScannerModel
 
 if TYPE_CHECKING:
-    from mapkit.localize.correlative import SearchParams
+    from mapkit.localize.correlative import SearchMap, SearchParams
+    from mapkit.localize.index import MapFields
 
 __all__ = [
     "DEGENERATE_STD_M",
@@ -162,15 +163,20 @@ class CorrelativeProposer:
     yaw is handled by one composition) on the likelihood field of the occupied cells.
     """
 
-    def __init__(self, m: OccupancyMap, params: SearchParams | None = None) -> None:
+    def __init__(
+        self, m: OccupancyMap, params: SearchParams | None = None, search_map: SearchMap | None = None
+    ) -> None:
+        """``search_map``: built before for this map and these ``params`` (a map index)."""
         from mapkit.localize.correlative import SearchParams, build_search_map
 
         self.map = m
         self.params = params if params is not None else SearchParams()
         self.T_map_grid = m.origin.as_array()
-        self.search_map = build_search_map(
+        if search_map is not None and search_map.params != self.params:
+            raise UsageError("a search map built with other search parameters")
+        self.search_map = search_map if search_map is not None else build_search_map(
             m.occupied_mask, m.free_mask, m.resolution_m, (0.0, 0.0), self.params
-        )
+        )  # fmt: skip
 
     def __getstate__(self) -> dict[str, object]:
         return {"map": self.map, "params": self.params}
@@ -230,6 +236,8 @@ class MapLocalizer:
             after); its candidates join the first ones and the decision is taken again,
             with ``fallback_rule`` (the rule calibrated for the fallback's own answers) when
             set, else ``options.rule``.
+        fields: the per-map fields built before (:class:`~mapkit.localize.index.MapFields`,
+            from a map index), checked against ``m`` and ``options``; ``None``: built here.
     """
 
     def __init__(
@@ -242,6 +250,7 @@ class MapLocalizer:
         top_k: int = 4,
         fallback: Proposer | None = None,
         fallback_rule: DecisionRule | None = None,
+        fields: MapFields | None = None,
     ) -> None:
         if not m.free_mask.any():
             raise UsageError("the map has no free space to localize in")
@@ -253,18 +262,27 @@ class MapLocalizer:
         self._scanner = scanner
         self.options = options or LocalizerOptions()
         self.top_k = top_k
-        self.proposer: Proposer = proposer if proposer is not None else CorrelativeProposer(m)
+        if fields is not None:
+            fields.check(m, self.options)
+        self.proposer: Proposer = (
+            proposer if proposer is not None
+            else CorrelativeProposer(m, search_map=None if fields is None else fields.search)
+        )  # fmt: skip
         self.fallback = fallback
         self.fallback_rule = fallback_rule
         #: what the stages are, for calibration files and reports (set by
         #: :func:`mapkit.localize.setup.build_localizer`)
         self.method = "correlative"
         self.model_sha256: str | None = None
-        self.lm_field: LMField = prepare_lm(
+        self.lm_field: LMField = fields.lm if fields is not None else prepare_lm(
             m.occupied_mask, m.resolution_m, m.origin.as_array(),
             max_distance_m=self.options.max_distance_m, surface=self.options.surface,
         )  # fmt: skip
-        self.scorer = ScanScorer(m, scanner, self.options.beam_model)
+        self.scorer = ScanScorer(
+            m, scanner, self.options.beam_model,
+            lookup_table=None if fields is None else fields.raycast_table,
+            distance_m=None if fields is None else fields.score_distance_m,
+        )  # fmt: skip
         self._cos = np.cos(scanner.angles_array())
         self._sin = np.sin(scanner.angles_array())
         self._T_laser_base = se2_inverse(scanner.T_base_laser.as_array())

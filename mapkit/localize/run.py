@@ -198,6 +198,11 @@ class LocalizeOptions:
         motion: with ``track``, where the motion between scans comes from: ``"odom"`` (the
             recording's odometry: refused when it has none), ``"scan"`` (scan-to-scan
             matching) or ``"auto"`` (odometry where the recording has it, else scans).
+        index: the map index (``mapkit index``, :mod:`mapkit.localize.index`) to start from:
+            ``"auto"`` (the map's ``<map>.mapkit-index.npz`` when it is there and built for
+            this map, scanner, method, surface and calibration; one that is not is said and
+            not used), ``"none"`` (build and calibrate now), or a path (refused, one line,
+            when it was built for anything else).
     """
 
     method: str = "correlative"
@@ -217,6 +222,7 @@ class LocalizeOptions:
     initialpose: str = "confident"
     track: bool = False
     motion: str = "auto"
+    index: str = "auto"
 
     def __post_init__(self) -> None:
         from mapkit.localize.setup import ALL_METHODS, MAP_ONLY_METHODS
@@ -454,6 +460,7 @@ def prepare_recording_localizer(
 
     from mapkit.localize.calibrate import calibration_options
     from mapkit.localize.decide import DecisionRule
+    from mapkit.localize.index import find_index, index_key
     from mapkit.localize.setup import prepare_localizer, surface_for
     from mapkit.recordings.trajectories import read_map_frame
     from mapkit.threads import choose_threads
@@ -473,7 +480,12 @@ def prepare_recording_localizer(
     say(f"method   {opts.method}, refinement surface {surface} ({why})")
 
     workers = choose_threads(opts.threads)
-    cal_opts = None if opts.calibration is not None else calibration_options(
+    key = index_key(
+        m, scanner, method=opts.method, surface=surface, calibration_scans=opts.calibration_scans,
+        seed=opts.seed, sensor_profile=opts.sensor_profile, model=opts.model,
+    )  # fmt: skip
+    index = None if opts.index == "none" else find_index(m, opts.index, key, say)
+    cal_opts = None if opts.calibration is not None or index is not None else calibration_options(
         opts.calibration_scans, opts.seed, opts.sensor_profile, scanner
     )  # fmt: skip
     with tqdm(
@@ -482,9 +494,11 @@ def prepare_recording_localizer(
     ) as bar:  # fmt: skip
         loc, cal = prepare_localizer(
             m, scanner, surface=surface, calibration=opts.calibration, calibration_options=cal_opts,
-            workers=workers, progress=bar_to(bar), method=opts.method, model=opts.model,
+            workers=workers, progress=bar_to(bar), method=opts.method, model=opts.model, index=index,
         )  # fmt: skip
     source = f"loaded from {opts.calibration}" if opts.calibration is not None else "calibrated now"
+    if opts.calibration is None and index is not None:
+        source = "from the map index"
     say(f"calibration {_describe_calibration(cal, source)}")
     file = None if opts.calibration is None else Path(opts.calibration)
     return PreparedLocalizer(loc, cal, file, surface, simulated, workers)

@@ -142,17 +142,25 @@ class ScanScorer:
         model: BeamModel | None = None,
         *,
         through_walls: bool = True,
+        lookup_table: NDArray[np.float32] | None = None,
+        distance_m: NDArray[np.float32] | None = None,
     ) -> None:
+        """``lookup_table`` and ``distance_m``: the raycaster's table and the 1 m distance field
+        of this map, built before (:mod:`mapkit.localize.index`)."""
         from mapkit.localize.field import distance_field
 
         self.map = m
         self.scanner = scanner
         self.model = model or BeamModel()
         self.through_walls = through_walls
-        self._caster = Raycaster(m, unknown="occupied")
+        self._caster = Raycaster(m, unknown="occupied", table=lookup_table)
         self._angles = scanner.angles_array()
         self._cos, self._sin = np.cos(self._angles), np.sin(self._angles)
-        self._dist_m = distance_field(m.occupied_mask, m.resolution_m, 1.0)
+        if distance_m is not None and distance_m.shape != m.grid.shape:
+            raise ValueError(f"scorer: a distance field {distance_m.shape} is not of this map {m.grid.shape}")
+        if distance_m is None:
+            distance_m = distance_field(m.occupied_mask, m.resolution_m, 1.0)
+        self._dist_m = distance_m
 
     def expected_ranges(self, T_map_base: ArrayLike, *, threads: int | None = 1) -> NDArray[np.float32]:
         """``(..., B)`` ranges the map predicts from robot poses ``(..., 3)`` (``+inf`` = none)."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from mapkit.errors import MapkitError, UsageError
 from mapkit.localize.calibrate import Calibration, CalibrationOptions, calibrate, scanner_sha256
@@ -17,6 +18,9 @@ from mapkit.localize.pipeline import LocalizerOptions, MapLocalizer
 from mapkit.localize.refine import Surface
 from mapkit.occupancy.occmap import OccupancyMap
 from mapkit.scans.scanner import ScannerModel
+
+if TYPE_CHECKING:
+    from mapkit.localize.index import MapFields, MapIndex
 
 __all__ = ["ALL_METHODS", "MAP_ONLY_METHODS", "build_localizer", "prepare_localizer", "surface_for"]
 
@@ -51,11 +55,13 @@ def build_localizer(
     method: str = "correlative",
     model: str | Path | None = None,
     surface: Surface = "centre",
+    fields: MapFields | None = None,
 ) -> MapLocalizer:
     """The stages for ``method`` (uncalibrated: the default decision rule).
 
     ``net`` and ``hybrid`` load the proposer ``model`` (torch is imported only then);
-    ``retrieval`` renders the map on its lattice (a few seconds).
+    ``retrieval`` renders the map on its lattice (a few seconds). ``fields``: the per-map
+    fields from a map index (:mod:`mapkit.localize.index`) instead of building them.
     """
     if method not in ALL_METHODS:
         raise UsageError(f"method must be one of {', '.join(ALL_METHODS)}, got {method!r}")
@@ -63,11 +69,11 @@ def build_localizer(
     if method in MAP_ONLY_METHODS and model is not None:
         raise UsageError(f"--model is for --method net or hybrid; {method} needs only the map")
     if method == "correlative":
-        return MapLocalizer(m, scanner, options=options)
+        return MapLocalizer(m, scanner, options=options, fields=fields)
     if method == "retrieval":
         from mapkit.localize.retrieval import RetrievalProposer
 
-        loc = MapLocalizer(m, scanner, RetrievalProposer(m, scanner), options)
+        loc = MapLocalizer(m, scanner, RetrievalProposer(m, scanner), options, fields=fields)
         loc.method = "retrieval"
         return loc
     if model is None:
@@ -80,8 +86,8 @@ def build_localizer(
     if method == "hybrid":
         from mapkit.localize.pipeline import CorrelativeProposer
 
-        fallback = CorrelativeProposer(m)
-    loc = MapLocalizer(m, scanner, proposer, options, fallback=fallback)
+        fallback = CorrelativeProposer(m, search_map=None if fields is None else fields.search)
+    loc = MapLocalizer(m, scanner, proposer, options, fallback=fallback, fields=fields)
     loc.method, loc.model_sha256 = method, sha256_file(Path(model))
     return loc
 
@@ -97,6 +103,7 @@ def prepare_localizer(
     progress: Callable[[int], None] | None = None,
     method: str = "correlative",
     model: str | Path | None = None,
+    index: MapIndex | None = None,
 ) -> tuple[MapLocalizer, Calibration]:
     """A localizer for ``m`` and ``scanner`` with its calibrated confident rule.
 
@@ -111,13 +118,19 @@ def prepare_localizer(
         progress: called with the number of calibration scans done.
         method: ``correlative``, ``net``, ``hybrid`` or ``retrieval`` (:func:`build_localizer`).
         model: the proposer checkpoint for ``net`` and ``hybrid``.
+        index: a map index already checked against this map, scanner, method and surface
+            (:func:`~mapkit.localize.index.load_index`): its fields, and its calibration
+            unless ``calibration`` is given.
 
     Raises:
         MapkitError: the calibration file does not belong to this map or scanner.
     """
     from mapkit.scans.synth import grid_sha256
 
-    loc = build_localizer(m, scanner, method=method, model=model, surface=surface)
+    fields = None if index is None else index.fields
+    loc = build_localizer(m, scanner, method=method, model=model, surface=surface, fields=fields)
+    if calibration is None and index is not None:
+        return loc.with_rule(index.calibration.rule, index.calibration.fallback_rule), index.calibration
     if calibration is not None:
         cal = Calibration.load(calibration)
         if cal.map_sha256 != grid_sha256(m):

@@ -388,9 +388,19 @@ class Raycaster:
     Raises:
         ValueError: an unknown ``unknown`` or ``backend`` value.
         ImportError: ``backend="numba"`` without numba installed.
+
+    ``table``: the :attr:`lookup_table` of the same map and ``unknown``, built before (a map
+    index, :mod:`mapkit.localize.index`), instead of building it here.
     """
 
-    def __init__(self, m: OccupancyMap, *, unknown: Unknown = "occupied", backend: Backend = "auto") -> None:
+    def __init__(
+        self,
+        m: OccupancyMap,
+        *,
+        unknown: Unknown = "occupied",
+        backend: Backend = "auto",
+        table: NDArray[np.float32] | None = None,
+    ) -> None:
         self.unknown: Unknown = _check_unknown(unknown)
         if backend not in ("auto", "numba", "numpy"):
             raise ValueError(f"backend must be 'auto', 'numba' or 'numpy', got {backend!r}")
@@ -403,7 +413,10 @@ class Raycaster:
 
             self._kernels = _raycast_numba
         self.map = m
-        self._table = _lookup_table(m, self.unknown)
+        want = (m.height_px + 2, m.width_px + 2)
+        if table is not None and (table.shape != want or table.dtype != np.float32):
+            raise ValueError(f"raycaster: a lookup table {table.dtype} {table.shape} is not of this map")
+        self._table = _lookup_table(m, self.unknown) if table is None else table
         self._flat = self._table.ravel()
 
     @property
