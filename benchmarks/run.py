@@ -14,6 +14,7 @@ def main() -> int:
     for name in names:
         path = HERE / f"{name}.py"
         print(f"== {name}", flush=True)
+        sys.argv = [str(path)]  # each benchmark's own arguments: none, all its parts
         runpy.run_path(str(path), run_name="__main__")
     return 0
 

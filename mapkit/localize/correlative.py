@@ -158,7 +158,10 @@ class SearchParams:
         occupied mask at the search resolution).
     branch_and_bound_depth : int
         Number of pyramid levels (Cartographer's meaning): top nodes cover
-        ``2**(depth-1)`` x ``2**(depth-1)`` search cells.
+        ``2**(depth-1)`` x ``2**(depth-1)`` search cells. 6 by default: the same answers as 5
+        and faster at every size measured (one thread, 2026-12-24: Intel 12.3 -> 10.8 ms a
+        scan, CSAIL 17.0 -> 16.3, generated maps of 1,636 / 6,546 / 26,182 m² 24.9 -> 18.7,
+        103 -> 69, 555 -> 226 ms); 7 and 8 are slower again (their coarse bounds prune little).
     angular_step_rad : float or None
         Yaw step; ``None``: ``acos(1 - res^2 / (2 r^2))`` with ``res`` the search
         resolution and ``r`` the ``range_percentile``-th percentile of the point
@@ -204,7 +207,7 @@ class SearchParams:
     search_resolution_m: float | None = 0.1
     sigma_m: float = DEFAULT_SIGMA_M
     coarse_field: str = "max"
-    branch_and_bound_depth: int = 5
+    branch_and_bound_depth: int = 6
     angular_step_rad: float | None = None
     range_percentile: float = 100.0
     min_range_for_step_m: float = 1.0
@@ -221,7 +224,7 @@ class SearchParams:
     nms_yaw_rad: float = math.pi / 6.0
     min_score: float = 0.0
     min_relative_score: float = 0.85
-    max_pyramid_mb: float = 96.0
+    max_pyramid_mb: float = 400.0
 
     def with_(self, **kw: Any) -> SearchParams:
         """Return a copy with some fields replaced."""
