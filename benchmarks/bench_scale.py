@@ -1,8 +1,8 @@
 """How start-up and per-scan localization grow with the map (issue 20): the map index, the search.
 
 Maps, smallest first: "campuses" of ``k x k`` distinct generated apartments side by side
-(``mapkit generate``: 12 x 16 m, 6 rooms, a seed each; k = 1, 3, 6, 9, 12, the largest over
-20,000 m² of free floor), then the real pairs of ``../shared/data`` (Intel, CSAIL; cleaned with
+(``mapkit generate``: 12 x 16 m, 6 rooms, a seed each; k = 1, 3, 6, 9, 11, 12, the two largest
+over 20,000 m² of free floor), then the real pairs of ``../shared/data`` (Intel, CSAIL; cleaned with
 ``mapkit clean`` defaults, their recordings' scanners). For each map, in this one run:
 
 * **the index** (:func:`mapkit.localize.index.build_index`, what ``mapkit index`` does): the
@@ -15,7 +15,8 @@ Maps, smallest first: "campuses" of ``k x k`` distinct generated apartments side
   share right (0.25 m, 5°) where the truth is known.
 
 Writes benchmarks/results/scale.json and docs/img/scale/time_vs_area.png.
-``python benchmarks/bench_scale.py 1 3`` runs some campus sizes only (and no real pairs).
+``python benchmarks/bench_scale.py 1 3`` runs some campus sizes only (and no real pairs), replacing
+their rows in scale.json and keeping the others.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
 from realpairs import PAIRS, cleaned  # noqa: E402  (benchmarks/ is not a package)
 
-SIZES = (1, 3, 6, 9, 12)
+SIZES = (1, 3, 6, 9, 11, 12)
 N_SCANS = 30
 CAL_SCANS = 400
 APARTMENT_M = (12.0, 16.0)
@@ -195,6 +196,10 @@ def main() -> None:
                 gt = p.ground_truth_base()[:N_SCANS]
                 r = p.scans.ranges_m[:N_SCANS].astype(np.float64)
                 rows.append(measure(name, p.map, p.clean, p.scans.scanner, "centre", p.bag, r, gt, tmp))
+    if only and OUT_JSON.exists():  # some sizes: the other rows kept from the last run
+        mine = {r["map"] for r in rows}
+        rows = [r for r in json.loads(OUT_JSON.read_text())["maps"] if r["map"] not in mine] + rows
+        rows.sort(key=lambda r: (not r["map"].startswith("campus"), r["free_m2"]))
     result = {
         "tool": f"mapkit {__version__}",
         "targets": {"per_scan": "median <= 50 ms, p99 <= 200 ms at every size, one thread",
