@@ -35,6 +35,9 @@ EXAMPLES = """examples:
   mapkit localize intel.mcap --map intel_clean.yaml --frame clean --initialpose all -o out/clean_frame
   mapkit localize intel.mcap --map intel_clean.yaml --track -o out/tracked      # hypotheses across scans
   mapkit localize robot_bag/ --map map_clean.yaml --track --motion odom --from 0.3 -o out/kidnapped
+  mapkit localize runs/ --map map_clean.yaml -o out/fleet                   # every recording in runs/
+  mapkit localize a.mcap b.mcap --map map_clean.yaml --cluster local:2 -o out/two    # 2 workers here
+  mapkit localize runs/ --map map_clean.yaml --cluster tcp://10.0.0.5:8786 -o out/fleet  # a Dask cluster
 """
 
 
@@ -46,6 +49,7 @@ def default_output(bag: Path) -> Path:
 
 
 def _cmd_localize(args: argparse.Namespace) -> int:
+    from mapkit.errors import UsageError
     from mapkit.localize.run import LocalizeOptions, format_summary, localize_recording
 
     opts = LocalizeOptions(  # refuses --method net, --until before --from and others before any work
@@ -68,9 +72,25 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         index=args.index,
     )
     map_path = given_or_recorded(args.map, ("clean_map",), "map", "mapkit localize BAG --map map_clean.yaml")
-    out: Path = args.output if args.output is not None else default_output(args.bag)
+    bags: list[Path] = args.bag
+    one = len(bags) == 1 and (bags[0].is_file() or (bags[0] / "metadata.yaml").exists() or not bags[0].exists())
+    if not one or args.cluster is not None:  # many recordings: one task each
+        from mapkit.localize.fleet import localize_recordings
+
+        if args.output is None:
+            raise UsageError("several recordings (or --cluster) need -o OUT: a folder for all their outputs")
+        fleet = localize_recordings(
+            bags, map_path, args.output, options=opts, cluster=args.cluster, force=args.force, info=say
+        )
+        t = fleet.summary["totals"]
+        say(
+            f"wrote    {fleet.out_dir}/ ({len(fleet.recordings)} recordings and summary.json): {t['localized']} "
+            f"of {t['scans']} scans localized, {t['confident']} confident, in {fleet.summary['seconds']:.1f} s"
+        )
+        return 0
+    out: Path = args.output if args.output is not None else default_output(bags[0])
     res = localize_recording(
-        args.bag, map_path, out, options=opts, force=args.force, progress=not args.quiet, info=say,
+        bags[0], map_path, out, options=opts, force=args.force, progress=not args.quiet, info=say,
         warn=lambda msg: print(msg, file=sys.stderr, flush=True),
     )  # fmt: skip
     say(format_summary(res.summary, res.out_dir))
@@ -98,7 +118,16 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         epilog=EXAMPLES,
         formatter_class=help_formatter(),
     )
-    p.add_argument("bag", type=Path, help="the recording (.bag, .mcap, ROS 2 bag directory)")
+    p.add_argument(
+        "bag", type=Path, nargs="+",
+        help="the recording (.bag, .mcap, ROS 2 bag directory); several, or a folder of them, give "
+        "OUT/<recording>/ each and OUT/summary.json over all",
+    )  # fmt: skip
+    p.add_argument(
+        "--cluster", metavar="ADDRESS",
+        help="localize the recordings as tasks on a Dask cluster: a scheduler's address (tcp://host:8786) "
+        "or local:N (N worker processes here); default: one after another on this machine",
+    )  # fmt: skip
     p.add_argument(
         "--map", type=Path, help="map YAML to localize in (default: the cleaned map in mapkit.yaml)"
     )
