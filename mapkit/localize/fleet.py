@@ -12,12 +12,12 @@ holding what ``mapkit localize <recording> -o OUT/<recording>`` writes (byte for
 ``poses.csv``), and ``OUT/summary.json`` over all of them; it is built aside and renamed at the
 end, so a failed run leaves nothing that looks complete.
 
-Why Dask and not Ray: the tasks are coarse (a recording each: seconds to minutes), independent
-and few (thousands at most), and return small files: what both engines do well. Dask's
-distributed scheduler is a pure-Python package of a few megabytes that starts a local cluster in
-about a second and runs in-process for tests; Ray is a much larger binary runtime (a C++
-raylet, an object store) whose strengths, actors and a shared-memory object store, these tasks
-do not use (measured: ``benchmarks/bench_fleet.py``; ``docs/scale.md``).
+Why Dask and not Ray, by measurement (``benchmarks/bench_fleet.py``, 8 simulated recordings,
+2026-12-24, 2 cores): the same tasks took 16.3 s on one Dask worker and 9.0 s on two (1.81x),
+18.6 and 11.5 s as Ray tasks (1.62x); a local Dask cluster starts in 0.3-0.5 s, Ray in 2.0 s;
+every ``poses.csv`` was the same as on this machine on both. The tasks are coarse (a recording
+each), independent and return small files: Ray's actors and shared-memory object store bring
+nothing to them, and Dask's distributed is a small pure-Python package.
 """
 
 from __future__ import annotations
@@ -90,6 +90,13 @@ def connect(address: str) -> Any:
             n = 0
         if n < 1:
             raise UsageError(f"--cluster {address}: local:N wants a whole number of workers >= 1")
+        import dask
+
+        # Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536 in their workers, which stops glibc
+        # from raising its trim threshold as large arrays come and go: a recording took 1.45x
+        # as long in such a worker (measured, 2026-12-24). The local workers go without it; a
+        # cluster of your own: set distributed.nanny.pre-spawn-environ likewise.
+        dask.config.set({"distributed.nanny.pre-spawn-environ": {}})
         cluster = LocalCluster(  # type: ignore[no-untyped-call]
             n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=50
         )
