@@ -152,3 +152,26 @@ def test_localizability_starts_from_the_index(tmp_path: Path, capsys: pytest.Cap
     assert "index    " not in capsys.readouterr().out
     a = json.loads((tmp_path / "loc" / "localizability.json").read_text())["summary"]
     assert a == json.loads((tmp_path / "loc2" / "localizability.json").read_text())["summary"]
+
+
+def test_an_index_is_mapped_and_a_worker_gets_its_path_not_its_arrays(tmp_path: Path) -> None:
+    import pickle
+
+    from mapkit.cli import main
+
+    bag, map_yaml, _ = _recording(tmp_path, tf_parent=None)
+    assert main(["index", str(map_yaml), "--scanner-from", str(bag), *FAST]) == 0
+    ix = load_index(index_path(map_yaml))
+    assert isinstance(ix.fields.lm.field_m.base, np.memmap) or isinstance(ix.fields.lm.field_m, np.memmap)
+    assert ix.fields.source == index_path(map_yaml).resolve()
+    m = twin_rooms_and_corridor()
+    loc = MapLocalizer(m, SCANNER, options=LocalizerOptions(surface="boundary"), fields=ix.fields)
+    blob = pickle.dumps(loc)  # what a spawned worker receives
+    built = pickle.dumps(MapLocalizer(m, SCANNER, options=LocalizerOptions(surface="boundary")))
+    assert str(index_path(map_yaml).resolve()).encode() in blob and len(blob) <= len(built) + 2000
+    again = pickle.loads(blob)
+    assert isinstance(again.proposer.search_map.pyramid.base, np.memmap) or isinstance(
+        again.proposer.search_map.pyramid, np.memmap
+    )
+    scans = _scans(m, _drive([(117, 30), (117.5, 58), (117.5, 75)]), seed=4)
+    np.testing.assert_array_equal(again.localize(scans).poses, loc.localize(scans).poses)

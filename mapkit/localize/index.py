@@ -92,6 +92,15 @@ class MapFields:
     search: SearchMap
     raycast_table: NDArray[np.float32]
     score_distance_m: NDArray[np.float32]
+    source: Path | None = None
+    """The index file the arrays are mapped from (``None``: built here, in memory)."""
+
+    def __reduce__(self) -> Any:
+        """Pickled as the index file's path when mapped from one: a worker process maps the same
+        file (the pages shared through the page cache) instead of receiving a copy."""
+        if self.source is not None:
+            return (_fields_from, (str(self.source),))
+        return (MapFields, (self.lm, self.search, self.raycast_table, self.score_distance_m, None))
 
     def check(self, m: OccupancyMap, options: Any) -> None:
         """Refuse fields that are not of map ``m`` (its shape and resolution) or whose surface
@@ -189,22 +198,57 @@ def save_index(
     return out
 
 
+def _mapped(path: Path) -> dict[str, NDArray[Any]]:
+    """Every array of an uncompressed ``.npz`` memory-mapped copy-on-write (``np.memmap`` mode
+    ``"c"``: the pages are the page cache's, shared by every process that maps the file, until
+    one writes). ``np.load`` maps ``.npy`` files but not the members of an ``.npz``; a member
+    stored without compression is a ``.npy`` at a fixed offset in the file."""
+    import struct
+
+    out: dict[str, NDArray[Any]] = {}
+    with zipfile.ZipFile(path) as zf, path.open("rb") as fh:
+        for info in zf.infolist():
+            if info.compress_type != zipfile.ZIP_STORED or not info.filename.endswith(".npy"):
+                raise ValueError(f"member {info.filename} is not an uncompressed array")
+            fh.seek(info.header_offset)
+            local = fh.read(30)
+            if local[:4] != b"PK\x03\x04":
+                raise ValueError(f"member {info.filename}: no local header")
+            name_len, extra_len = struct.unpack("<HH", local[26:30])
+            fh.seek(info.header_offset + 30 + name_len + extra_len)
+            version = np.lib.format.read_magic(fh)
+            fmt = np.lib.format
+            read = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+            shape, fortran, dtype = read(fh)
+            if dtype.hasobject:
+                raise ValueError(f"member {info.filename} holds Python objects")
+            out[info.filename[:-4]] = np.memmap(
+                path, dtype=dtype, mode="c", offset=fh.tell(), shape=shape, order="F" if fortran else "C"
+            )
+    return out
+
+
+def _fields_from(path: str) -> MapFields:
+    """The fields of the index at ``path``, mapped (what a pickled :class:`MapFields` becomes)."""
+    return load_index(path).fields
+
+
 def load_index(path: str | Path, expect: IndexKey | None = None) -> MapIndex:
-    """Read an index written by :func:`save_index`; with ``expect``, refuse one built for another
-    key. Every refusal is one line (:class:`~mapkit.errors.MapkitError`)."""
+    """Read an index written by :func:`save_index`, its arrays memory-mapped (:func:`_mapped`);
+    with ``expect``, refuse one built for another key. Every refusal is one line
+    (:class:`~mapkit.errors.MapkitError`)."""
     p = Path(path)
     try:
-        with np.load(p, allow_pickle=False) as z:
-            head = json.loads(bytes(z["head"]).decode())
-            if not isinstance(head, dict) or head.get("format") != INDEX_FORMAT:
-                raise MapkitError(
-                    f"{p}: a map index of format {head.get('format') if isinstance(head, dict) else '?'}, "
-                    f"this mapkit reads format {INDEX_FORMAT}: rebuild it with mapkit index"
-                )
-            key = IndexKey(**head["key"])
-            if expect is not None and (why := key.differs(expect)) is not None:
-                raise MapkitError(f"{p}: a map index for {why}; rebuild it with mapkit index")
-            arrays = {k: z[k] for k in z.files if k != "head"}
+        arrays = _mapped(p)
+        head = json.loads(bytes(arrays.pop("head")).decode())
+        if not isinstance(head, dict) or head.get("format") != INDEX_FORMAT:
+            raise MapkitError(
+                f"{p}: a map index of format {head.get('format') if isinstance(head, dict) else '?'}, "
+                f"this mapkit reads format {INDEX_FORMAT}: rebuild it with mapkit index"
+            )
+        key = IndexKey(**head["key"])
+        if expect is not None and (why := key.differs(expect)) is not None:
+            raise MapkitError(f"{p}: a map index for {why}; rebuild it with mapkit index")
     except FileNotFoundError:
         raise MapkitError(f"{p}: no such map index") from None
     except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile, UnicodeDecodeError) as err:
@@ -212,7 +256,7 @@ def load_index(path: str | Path, expect: IndexKey | None = None) -> MapIndex:
     try:
         lm = _join(LMField, "lm/", arrays, head["lm"])
         search = _join(SearchMap, "search/", arrays, head["search"])
-        f = MapFields(lm, search, arrays["raycast_table"], arrays["score_distance_m"])
+        f = MapFields(lm, search, arrays["raycast_table"], arrays["score_distance_m"], p.resolve())
         cal = Calibration.from_dict(head["calibration"], str(p))
     except (KeyError, TypeError, ValueError) as err:
         raise MapkitError(f"{p}: damaged map index ({type(err).__name__}: {err})") from None

@@ -34,6 +34,7 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
@@ -164,12 +165,18 @@ class CorrelativeProposer:
     """
 
     def __init__(
-        self, m: OccupancyMap, params: SearchParams | None = None, search_map: SearchMap | None = None
+        self,
+        m: OccupancyMap,
+        params: SearchParams | None = None,
+        search_map: SearchMap | None = None,
+        index: Path | None = None,
     ) -> None:
-        """``search_map``: built before for this map and these ``params`` (a map index)."""
+        """``search_map``: built before for this map and these ``params``; ``index``: the map index
+        file it is mapped from (a pickled proposer then carries the path, not the pyramid)."""
         from mapkit.localize.correlative import SearchParams, build_search_map
 
         self.map = m
+        self._index = index
         self.params = params if params is not None else SearchParams()
         self.T_map_grid = m.origin.as_array()
         if search_map is not None and search_map.params != self.params:
@@ -179,10 +186,16 @@ class CorrelativeProposer:
         )  # fmt: skip
 
     def __getstate__(self) -> dict[str, object]:
-        return {"map": self.map, "params": self.params}
+        return {"map": self.map, "params": self.params, "index": self._index}
 
     def __setstate__(self, state: dict[str, object]) -> None:
-        self.__init__(state["map"], state["params"])  # type: ignore[misc]
+        index = state.get("index")
+        search_map = None
+        if index is not None:  # mapped from the same file as in the parent
+            from mapkit.localize.index import load_index
+
+            search_map = load_index(index).fields.search  # type: ignore[arg-type]
+        self.__init__(state["map"], state["params"], search_map, index)  # type: ignore[misc]
 
     def propose(
         self,
@@ -264,9 +277,13 @@ class MapLocalizer:
         self.top_k = top_k
         if fields is not None:
             fields.check(m, self.options)
+        self._fields = fields
         self.proposer: Proposer = (
             proposer if proposer is not None
-            else CorrelativeProposer(m, search_map=None if fields is None else fields.search)
+            else CorrelativeProposer(
+                m, search_map=None if fields is None else fields.search,
+                index=None if fields is None else fields.source,
+            )
         )  # fmt: skip
         self.fallback = fallback
         self.fallback_rule = fallback_rule
@@ -290,10 +307,13 @@ class MapLocalizer:
         self._cov_floor = np.diag(floor**2)
 
     def __getstate__(self) -> dict[str, object]:
+        # fields mapped from an index travel as its path (the worker maps the same file);
+        # fields built here are built again in the worker rather than copied
+        mapped = self._fields if self._fields is not None and self._fields.source is not None else None
         return {"m": self.map, "scanner": self._scanner, "proposer": self.proposer,
                 "options": self.options, "top_k": self.top_k, "fallback": self.fallback,
                 "fallback_rule": self.fallback_rule, "method": self.method,
-                "model_sha256": self.model_sha256}  # fmt: skip
+                "model_sha256": self.model_sha256, "fields": mapped}  # fmt: skip
 
     def __setstate__(self, state: dict[str, object]) -> None:
         method, model_sha256 = state.pop("method"), state.pop("model_sha256")

@@ -86,7 +86,8 @@ def build_localizer(
     if method == "hybrid":
         from mapkit.localize.pipeline import CorrelativeProposer
 
-        fallback = CorrelativeProposer(m, search_map=None if fields is None else fields.search)
+        search, index = (None, None) if fields is None else (fields.search, fields.source)
+        fallback = CorrelativeProposer(m, search_map=search, index=index)
     loc = MapLocalizer(m, scanner, proposer, options, fallback=fallback, fields=fields)
     loc.method, loc.model_sha256 = method, sha256_file(Path(model))
     return loc
