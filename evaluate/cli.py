@@ -10,6 +10,7 @@ from pathlib import Path
 
 from mapkit.cli.common import (
     Parser,
+    add_recordings_arguments,
     add_sensor_profile_option,
     given_or_recorded,
     help_formatter,
@@ -27,6 +28,7 @@ EXAMPLES = """examples:
   evaluate intel.mcap --model intel.pt --map intel_clean.yaml -o report/intel
   evaluate intel.mcap --map intel_clean.yaml -o report/corr   # correlative: no model, heading unknown
   evaluate intel.mcap --map intel_clean.yaml --model full.pt --method net,correlative,hybrid -o report/all
+  evaluate runs/ --map map_clean.yaml --cluster local:2 -o report/fleet   # every recording in runs/
   evaluate sim.mcap --map apt.yaml --calibration-scans 100 -o report/sim
   evaluate intel.mcap --map intel_clean.yaml --from 0.5 -o report/test    # the second half only
   evaluate intel.mcap --model intel.pt --until 120s -o report/first       # the first two minutes
@@ -144,10 +146,30 @@ def _cmd(args: argparse.Namespace) -> int:
     def warn(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
-    say(f"bag     {args.bag}" + (f"\nmodel   {model}" if model is not None else ""))
+    from mapkit.localize.fleet import one_recording
+
+    bags: list[Path] = args.bag
+    if not one_recording(bags) or args.cluster is not None:  # many recordings: one task each
+        from mapkit.localize.fleet import evaluate_recordings
+
+        if len(methods) > 1:
+            raise UsageError("several recordings (or --cluster) take one --method; compare methods on one")
+        fleet = evaluate_recordings(
+            bags, map_path, args.output, model=model, options=options(methods[0]), cluster=args.cluster,
+            force=args.force, info=say,
+        )  # fmt: skip
+        pooled = fleet.summary["pooled"]
+        share = pooled["within_0.25_m_and_5_deg"]
+        say(
+            f"wrote   {fleet.out_dir}/ ({len(fleet.recordings)} reports and summary.json): "
+            f"{pooled['scans_evaluated']} scans evaluated, "
+            + ("none" if share is None else f"{100 * share:.1f} % within 0.25 m and 5°")
+        )
+        return 0
+    say(f"bag     {bags[0]}" + (f"\nmodel   {model}" if model is not None else ""))
     if len(methods) == 1:
         rep = evaluate_recording(
-            args.bag,
+            bags[0],
             model,
             args.output,
             map_path=map_path,
@@ -164,7 +186,7 @@ def _cmd(args: argparse.Namespace) -> int:
     if args.calibration is not None:
         raise UsageError("--calibration belongs to one method; compare methods with calibrations made now")
     cmp = compare_methods(
-        args.bag, model, args.output, methods, map_path=map_path, options=options,
+        bags[0], model, args.output, methods, map_path=map_path, options=options,
         force=args.force, progress=not args.quiet, warn=warn, info=say,
     )  # fmt: skip
     say(cmp.text)
@@ -188,7 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EXAMPLES,
         formatter_class=help_formatter(),
     )
-    p.add_argument("bag", type=Path, help="the recording (.bag, .mcap, ROS 2 bag directory)")
+    add_recordings_arguments(p, "evaluate", "pooled over all")
     p.add_argument(
         "--model",
         type=Path,

@@ -114,3 +114,33 @@ def test_fleet_refusals_are_one_line_and_write_nothing(
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and words in err, (args, err)
         assert not out.exists()
+
+
+def test_evaluate_over_a_folder_here_and_on_a_local_cluster(
+    runs: tuple[Path, Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    pytest.importorskip("distributed")
+    from mapkit.evaluate.cli import main as evaluate_main
+
+    folder, map_yaml, _ = runs
+    opts = ["--map", str(map_yaml), "--calibration-scans", "40", "--quiet"]
+    single = tmp_path / "single"
+    for b in sorted(folder.iterdir()):
+        assert evaluate_main([str(b), *opts, "--threads", "1", "-o", str(single / b.stem)]) == 0
+    for extra, name in (([], "here"), (["--cluster", "local:2"], "cluster")):
+        out = tmp_path / name
+        assert evaluate_main([str(folder), *opts, *extra, "-o", str(out)]) == 0
+        text = capsys.readouterr().out
+        assert "2 reports and summary.json" in text and "within 0.25 m and 5°" in text, text
+        for b in sorted(folder.iterdir()):
+            assert (out / b.stem / "errors.csv").read_bytes() == (single / b.stem / "errors.csv").read_bytes()
+            assert (out / b.stem / "index.html").exists()
+        s = json.loads((out / "summary.json").read_text())
+        n = sum(v["scans"]["evaluated"] for v in s["per_recording"].values())
+        assert s["pooled"]["scans_evaluated"] == n > 0 and s["recordings"] == 2
+    assert (
+        evaluate_main([str(folder), *opts, "--method", "correlative,retrieval", "-o", str(tmp_path / "x")])
+        == 2
+    )
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "one --method" in err and not (tmp_path / "x").exists()

@@ -346,3 +346,20 @@ def run(argv: Sequence[str] | None, parser: argparse.ArgumentParser, prog: str) 
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
+
+
+def add_recordings_arguments(p: argparse.ArgumentParser, verb: str, summary: str) -> None:
+    """The ``BAG ...`` positional (one recording, several, or a folder of them) and ``--cluster``,
+    as ``mapkit localize`` and ``evaluate`` share them (:mod:`mapkit.localize.fleet`)."""
+    from pathlib import Path
+
+    p.add_argument(
+        "bag", type=Path, nargs="+",
+        help="the recording (.bag, .mcap, ROS 2 bag directory); several, or a folder of them, give "
+        f"OUT/<recording>/ each and OUT/summary.json {summary}",
+    )  # fmt: skip
+    p.add_argument(
+        "--cluster", metavar="ADDRESS",
+        help=f"{verb} the recordings as tasks on a Dask cluster: a scheduler's address (tcp://host:8786) "
+        "or local:N (N worker processes here); default: one after another on this machine",
+    )  # fmt: skip

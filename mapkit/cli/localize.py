@@ -8,6 +8,7 @@ from pathlib import Path
 
 from mapkit.cli.common import (
     Parser,
+    add_recordings_arguments,
     add_run_options,
     add_sensor_profile_option,
     given_or_recorded,
@@ -72,11 +73,10 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         index=args.index,
     )
     map_path = given_or_recorded(args.map, ("clean_map",), "map", "mapkit localize BAG --map map_clean.yaml")
-    bags: list[Path] = args.bag
-    one = len(bags) == 1 and (bags[0].is_file() or (bags[0] / "metadata.yaml").exists() or not bags[0].exists())
-    if not one or args.cluster is not None:  # many recordings: one task each
-        from mapkit.localize.fleet import localize_recordings
+    from mapkit.localize.fleet import localize_recordings, one_recording
 
+    bags: list[Path] = args.bag
+    if not one_recording(bags) or args.cluster is not None:  # many recordings: one task each
         if args.output is None:
             raise UsageError("several recordings (or --cluster) need -o OUT: a folder for all their outputs")
         fleet = localize_recordings(
@@ -118,16 +118,7 @@ def add_parser(sub: argparse._SubParsersAction[Parser]) -> None:
         epilog=EXAMPLES,
         formatter_class=help_formatter(),
     )
-    p.add_argument(
-        "bag", type=Path, nargs="+",
-        help="the recording (.bag, .mcap, ROS 2 bag directory); several, or a folder of them, give "
-        "OUT/<recording>/ each and OUT/summary.json over all",
-    )  # fmt: skip
-    p.add_argument(
-        "--cluster", metavar="ADDRESS",
-        help="localize the recordings as tasks on a Dask cluster: a scheduler's address (tcp://host:8786) "
-        "or local:N (N worker processes here); default: one after another on this machine",
-    )  # fmt: skip
+    add_recordings_arguments(p, "localize", "over all")
     p.add_argument(
         "--map", type=Path, help="map YAML to localize in (default: the cleaned map in mapkit.yaml)"
     )

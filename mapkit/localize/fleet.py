@@ -33,7 +33,14 @@ from typing import Any
 from mapkit.errors import MapkitError, UsageError
 from mapkit.localize.run import LocalizeOptions
 
-__all__ = ["FleetResult", "connect", "find_recordings", "localize_recordings"]
+__all__ = [
+    "FleetResult",
+    "connect",
+    "evaluate_recordings",
+    "find_recordings",
+    "localize_recordings",
+    "one_recording",
+]
 
 #: Recording file types found in a directory (and ROS 2 bag directories: with metadata.yaml).
 RECORDING_SUFFIXES = (".mcap", ".bag")
@@ -65,6 +72,15 @@ def find_recordings(paths: Sequence[str | Path]) -> list[Path]:
             raise UsageError(f"two recordings named {n}: {names[n]} and {p} (their outputs would collide)")
         names[n] = p
     return out
+
+
+def one_recording(paths: Sequence[Path]) -> bool:
+    """Whether a command's recordings are one recording (a file, a ROS 2 bag folder, or a path that
+    is not there: its own command says so), not several or a folder of them."""
+    if len(paths) != 1:
+        return False
+    p = paths[0]
+    return p.is_file() or (p / "metadata.yaml").exists() or not p.exists()
 
 
 def _is_recording(q: Path) -> bool:
@@ -110,6 +126,22 @@ def connect(address: str) -> Any:
         ) from None
 
 
+def _evaluate_one(
+    bag: str, map_path: str, model: str | None, options: Any
+) -> tuple[str, dict[str, bytes], dict[str, Any]]:
+    """One recording evaluated (``evaluate BAG``) in a temporary directory: its name, every file of
+    its report (paths relative to it) as bytes, its summary."""
+    from mapkit.evaluate.run import evaluate_recording
+
+    with tempfile.TemporaryDirectory(prefix="mapkit-fleet-") as d:
+        rep = evaluate_recording(
+            bag, model, Path(d) / "rep", map_path=map_path, options=options, progress=False
+        )
+        root = Path(rep.out_dir)
+        files = {str(f.relative_to(root)): f.read_bytes() for f in sorted(root.rglob("*")) if f.is_file()}
+    return _name(Path(bag)), files, json.loads(files["summary.json"])  # as the report says it
+
+
 def _one(bag: str, map_path: str, options: LocalizeOptions) -> tuple[str, dict[str, bytes], dict[str, Any]]:
     """One recording, localized in a temporary directory: its name, its files' bytes, its summary."""
     from mapkit.localize.run import localize_recording
@@ -145,7 +177,7 @@ def localize_recordings(
     parallelism is over recordings). Everything is checked before the work: the recordings,
     the output, the cluster."""
     from mapkit import __version__
-    from mapkit.fileio import atomic_directory, check_writable
+    from mapkit.fileio import check_writable
 
     say = info or (lambda _msg: None)
     found = find_recordings(bags)
@@ -154,27 +186,7 @@ def localize_recordings(
     if not Path(map_path).exists():
         raise UsageError(f"{map_path}: no such map")
     opts = replace(options or LocalizeOptions(), threads=1)
-    client = None if cluster is None else connect(cluster)
-    t0 = time.perf_counter()
-    try:
-        if client is None:
-            say(f"fleet    {len(found)} recordings, one after another on this machine")
-            results = []
-            for i, b in enumerate(found):
-                results.append(_one(str(b), str(map_path), opts))
-                say(f"fleet    {i + 1} of {len(found)}: {results[-1][0]}")
-        else:
-            workers = len(client.scheduler_info().get("workers", {}))
-            say(f"fleet    {len(found)} recordings on the Dask cluster {cluster} ({workers} workers)")
-            futures = [client.submit(_one, str(b), str(map_path), opts, pure=False) for b in found]
-            results = client.gather(futures)
-    finally:
-        if client is not None:
-            cluster_obj = getattr(client, "cluster", None)
-            client.close()
-            if cluster_obj is not None and cluster is not None and cluster.startswith("local:"):
-                cluster_obj.close()
-    seconds = time.perf_counter() - t0
+    results, seconds = _run(_one, [(str(b), str(map_path), opts) for b in found], cluster, say)
     per = {name: s for name, _f, s in results}
     total = {
         k: sum(int(s.get("counts", {}).get(k, 0)) for s in per.values())
@@ -184,11 +196,109 @@ def localize_recordings(
         "tool": f"mapkit {__version__}", "map": str(map_path), "cluster": cluster or "this machine",
         "recordings": len(results), "seconds": seconds, "totals": total, "per_recording": per,
     }  # fmt: skip
+    _write(out, results, summary, force)
+    return FleetResult(out, tuple(n for n, _f, _s in results), summary)
+
+
+Task = tuple[str, dict[str, bytes], dict[str, Any]]
+
+
+def _run(
+    fn: Callable[..., Task], args: list[tuple[Any, ...]], cluster: str | None, say: Callable[[str], None]
+) -> tuple[list[Task], float]:
+    """``fn(*a)`` for every ``a`` of ``args``: here in turn, or as tasks on the Dask ``cluster``;
+    the results in ``args``' order and the seconds taken."""
+    client = None if cluster is None else connect(cluster)
+    t0 = time.perf_counter()
+    try:
+        if client is None:
+            say(f"fleet    {len(args)} recordings, one after another on this machine")
+            results = []
+            for i, a in enumerate(args):
+                results.append(fn(*a))
+                say(f"fleet    {i + 1} of {len(args)}: {results[-1][0]}")
+        else:
+            workers = len(client.scheduler_info().get("workers", {}))
+            say(f"fleet    {len(args)} recordings on the Dask cluster {cluster} ({workers} workers)")
+            results = client.gather([client.submit(fn, *a, pure=False) for a in args])
+    finally:
+        if client is not None:
+            local = getattr(client, "cluster", None)
+            client.close()
+            if local is not None and cluster is not None and cluster.startswith("local:"):
+                local.close()
+    return list(results), time.perf_counter() - t0
+
+
+def _write(out: Path, results: list[Task], summary: dict[str, Any], force: bool) -> None:
+    """``out/<recording>/...`` and ``out/summary.json``, built aside and renamed at the end."""
+    from mapkit.fileio import atomic_directory
+
     with atomic_directory(out, force=force) as tmp:
         for name, files, _s in results:
-            d = tmp / name
-            d.mkdir()
-            for fname, data in files.items():
-                (d / fname).write_bytes(data)
+            for rel, data in files.items():
+                f = tmp / name / rel
+                f.parent.mkdir(parents=True, exist_ok=True)
+                f.write_bytes(data)
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+
+
+def evaluate_recordings(
+    bags: Sequence[str | Path],
+    map_path: str | Path | None,
+    out_dir: str | Path,
+    *,
+    model: str | Path | None = None,
+    options: Any = None,
+    cluster: str | None = None,
+    force: bool = False,
+    info: Callable[[str], None] | None = None,
+) -> FleetResult:
+    """``evaluate`` over many recordings (:func:`find_recordings`): ``out_dir/<recording>/`` holds
+    each one's report as ``evaluate <recording> -o out_dir/<recording>`` writes it, and
+    ``out_dir/summary.json`` the figures pooled over every evaluated scan (the share within
+    0.25 m and 5°, position error median and p99) beside each recording's summary."""
+    import csv
+    import io
+
+    import numpy as np
+
+    from mapkit import __version__
+    from mapkit.evaluate.run import EvaluateOptions
+    from mapkit.fileio import check_writable
+
+    say = info or (lambda _msg: None)
+    found = find_recordings(bags)
+    out = Path(out_dir).expanduser()
+    check_writable(out, force=force)
+    if map_path is not None and not Path(map_path).exists():
+        raise UsageError(f"{map_path}: no such map")
+    opts = replace(options or EvaluateOptions(), threads=1)
+    m = None if map_path is None else str(map_path)
+    md = None if model is None else str(model)
+    results, seconds = _run(_evaluate_one, [(str(b), m, md, opts) for b in found], cluster, say)
+    err: list[float] = []
+    right: list[bool] = []
+    for task in results:
+        rows = list(csv.DictReader(io.StringIO(task[1]["errors.csv"].decode())))
+        for r in rows:
+            if r["error_m"] == "" or r["skip_reason"]:
+                continue
+            e = float(r["error_m"])
+            h = r["heading_error_deg"]
+            err.append(e)
+            right.append(e <= 0.25 and (h == "" or float(h) <= 5.0))
+    pooled = {
+        "scans_evaluated": len(err),
+        "within_0.25_m_and_5_deg": float(np.mean(right)) if right else None,
+        "position_error_m": {"median": float(np.median(err)), "p99": float(np.percentile(err, 99))}
+        if err
+        else None,
+    }
+    summary = {
+        "tool": f"mapkit {__version__}", "map": m, "model": md, "cluster": cluster or "this machine",
+        "recordings": len(results), "seconds": seconds, "pooled": pooled,
+        "per_recording": {name: s for name, _f, s in results},
+    }  # fmt: skip
+    _write(out, results, summary, force)
     return FleetResult(out, tuple(n for n, _f, _s in results), summary)
