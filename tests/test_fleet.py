@@ -138,6 +138,9 @@ def test_evaluate_over_a_folder_here_and_on_a_local_cluster(
         s = json.loads((out / "summary.json").read_text())
         n = sum(v["scans"]["evaluated"] for v in s["per_recording"].values())
         assert s["pooled"]["scans_evaluated"] == n > 0 and s["recordings"] == 2
+        for key in ("within_0.25_m", "within_0.25_m_and_5_deg"):  # as evaluate counts each recording
+            hits = sum(v["success_rate"][key] * v["scans"]["evaluated"] for v in s["per_recording"].values())
+            assert s["pooled"][key] == pytest.approx(hits / n), key
     assert (
         evaluate_main([str(folder), *opts, "--method", "correlative,retrieval", "-o", str(tmp_path / "x")])
         == 2

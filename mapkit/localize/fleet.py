@@ -196,7 +196,7 @@ def localize_recordings(
         "tool": f"mapkit {__version__}", "map": str(map_path), "cluster": cluster or "this machine",
         "recordings": len(results), "seconds": seconds, "totals": total, "per_recording": per,
     }  # fmt: skip
-    _write(out, results, summary, force)
+    _write(out, results, lambda _tmp: summary, force)
     return FleetResult(out, tuple(n for n, _f, _s in results), summary)
 
 
@@ -230,8 +230,11 @@ def _run(
     return list(results), time.perf_counter() - t0
 
 
-def _write(out: Path, results: list[Task], summary: dict[str, Any], force: bool) -> None:
-    """``out/<recording>/...`` and ``out/summary.json``, built aside and renamed at the end."""
+def _write(
+    out: Path, results: list[Task], summary: Callable[[Path], dict[str, Any]], force: bool
+) -> dict[str, Any]:
+    """``out/<recording>/...`` and ``out/summary.json`` (``summary(tmp)``, made from the files
+    written under ``tmp``), built aside and renamed at the end; returns the summary."""
     from mapkit.fileio import atomic_directory
 
     with atomic_directory(out, force=force) as tmp:
@@ -240,7 +243,42 @@ def _write(out: Path, results: list[Task], summary: dict[str, Any], force: bool)
                 f = tmp / name / rel
                 f.parent.mkdir(parents=True, exist_ok=True)
                 f.write_bytes(data)
-        (tmp / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+        doc = summary(tmp)
+        (tmp / "summary.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
+    return doc
+
+
+def _pooled(errors_csvs: list[Path]) -> dict[str, Any]:
+    """The figures of every evaluated scan of these reports (``evaluate``'s errors.csv, read by
+    :func:`~mapkit.evaluate.report.read_errors_csv`) taken together, as ``evaluate`` counts them
+    for one recording: over the evaluated scans (a skip reason: not evaluated), a scan without a
+    pose a miss; the heading's threshold only where the heading was estimated."""
+    import numpy as np
+
+    from mapkit.evaluate.metrics import POSE_SUCCESS
+    from mapkit.evaluate.report import read_errors_csv
+
+    tables = [read_errors_csv(p) for p in errors_csvs]
+    err = np.concatenate([t.error_m[~t.skipped] for t in tables]) if tables else np.zeros(0)
+    head = np.concatenate([t.heading_error_deg[~t.skipped] for t in tables]) if tables else np.zeros(0)
+    loc = np.isfinite(err)
+    max_m, max_deg = POSE_SUCCESS
+    with np.errstate(invalid="ignore"):
+        near = loc & (err <= max_m)
+        turned = np.isfinite(head) & (np.abs(head) <= max_deg)
+    estimated = bool(np.isfinite(head[loc]).any())
+    n = int(err.size)
+    return {
+        "scans_evaluated": n,
+        "localized": int(loc.sum()),
+        f"within_{max_m:g}_m": float(near.sum() / n) if n else None,
+        f"within_{max_m:g}_m_and_{max_deg:g}_deg": float((near & turned).sum() / n)
+        if n and estimated
+        else None,
+        "position_error_m": {"median": float(np.median(err[loc])), "p99": float(np.percentile(err[loc], 99))}
+        if loc.any()
+        else None,
+    }
 
 
 def evaluate_recordings(
@@ -256,13 +294,9 @@ def evaluate_recordings(
 ) -> FleetResult:
     """``evaluate`` over many recordings (:func:`find_recordings`): ``out_dir/<recording>/`` holds
     each one's report as ``evaluate <recording> -o out_dir/<recording>`` writes it, and
-    ``out_dir/summary.json`` the figures pooled over every evaluated scan (the share within
-    0.25 m and 5°, position error median and p99) beside each recording's summary."""
-    import csv
-    import io
-
-    import numpy as np
-
+    ``out_dir/summary.json`` the figures pooled over every evaluated scan (:func:`_pooled`: the
+    shares within 0.25 m and within 0.25 m and 5°, position error median and p99) beside each
+    recording's summary."""
     from mapkit import __version__
     from mapkit.evaluate.run import EvaluateOptions
     from mapkit.fileio import check_writable
@@ -277,28 +311,14 @@ def evaluate_recordings(
     m = None if map_path is None else str(map_path)
     md = None if model is None else str(model)
     results, seconds = _run(_evaluate_one, [(str(b), m, md, opts) for b in found], cluster, say)
-    err: list[float] = []
-    right: list[bool] = []
-    for task in results:
-        rows = list(csv.DictReader(io.StringIO(task[1]["errors.csv"].decode())))
-        for r in rows:
-            if r["error_m"] == "" or r["skip_reason"]:
-                continue
-            e = float(r["error_m"])
-            h = r["heading_error_deg"]
-            err.append(e)
-            right.append(e <= 0.25 and (h == "" or float(h) <= 5.0))
-    pooled = {
-        "scans_evaluated": len(err),
-        "within_0.25_m_and_5_deg": float(np.mean(right)) if right else None,
-        "position_error_m": {"median": float(np.median(err)), "p99": float(np.percentile(err, 99))}
-        if err
-        else None,
-    }
-    summary = {
-        "tool": f"mapkit {__version__}", "map": m, "model": md, "cluster": cluster or "this machine",
-        "recordings": len(results), "seconds": seconds, "pooled": pooled,
-        "per_recording": {name: s for name, _f, s in results},
-    }  # fmt: skip
-    _write(out, results, summary, force)
-    return FleetResult(out, tuple(n for n, _f, _s in results), summary)
+
+    def summary(tmp: Path) -> dict[str, Any]:
+        return {
+            "tool": f"mapkit {__version__}", "map": m, "model": md, "cluster": cluster or "this machine",
+            "recordings": len(results), "seconds": seconds,
+            "pooled": _pooled([tmp / name / "errors.csv" for name, _f, _s in results]),
+            "per_recording": {name: s for name, _f, s in results},
+        }  # fmt: skip
+
+    doc = _write(out, results, summary, force)
+    return FleetResult(out, tuple(n for n, _f, _s in results), doc)
