@@ -120,20 +120,11 @@ class MapFields:
 def build_fields(m: OccupancyMap, options: Any, params: SearchParams | None = None) -> MapFields:
     """The fields a localizer with ``options`` (:class:`~mapkit.localize.pipeline.LocalizerOptions`)
     builds for ``m``, by the same builders."""
-    from mapkit.localize.correlative import build_search_map
-    from mapkit.localize.field import distance_field
-    from mapkit.localize.refine import prepare_lm
-    from mapkit.scans.raycast import Raycaster
+    from mapkit.localize.pipeline import lm_field_for, search_map_for
+    from mapkit.localize.score import scorer_tables
 
-    lm = prepare_lm(
-        m.occupied_mask, m.resolution_m, m.origin.as_array(),
-        max_distance_m=options.max_distance_m, surface=options.surface,
-    )  # fmt: skip
-    search = build_search_map(
-        m.occupied_mask, m.free_mask, m.resolution_m, (0.0, 0.0), params or SearchParams()
-    )
-    table = np.array(Raycaster(m, unknown="occupied").lookup_table)
-    return MapFields(lm, search, table, distance_field(m.occupied_mask, m.resolution_m, 1.0))
+    table, distance_m = scorer_tables(m)
+    return MapFields(lm_field_for(m, options), search_map_for(m, params or SearchParams()), table, distance_m)
 
 
 @dataclass(frozen=True, eq=False)

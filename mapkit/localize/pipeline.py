@@ -157,6 +157,23 @@ class ScanFix:
     """:func:`~mapkit.localize.decide.lead_z` of the best over the runner-up (``inf``: none)."""
 
 
+def search_map_for(m: OccupancyMap, params: SearchParams) -> SearchMap:
+    """The correlative search's per-map pyramid (what :class:`CorrelativeProposer` builds; a map
+    index stores it): candidates in the free cells, in the grid frame."""
+    from mapkit.localize.correlative import build_search_map
+
+    return build_search_map(m.occupied_mask, m.free_mask, m.resolution_m, (0.0, 0.0), params)
+
+
+def lm_field_for(m: OccupancyMap, options: LocalizerOptions) -> LMField:
+    """The refinement's distance fields of ``m`` for ``options`` (surface, clip): what
+    :class:`MapLocalizer` builds; a map index stores them."""
+    return prepare_lm(
+        m.occupied_mask, m.resolution_m, m.origin.as_array(),
+        max_distance_m=options.max_distance_m, surface=options.surface,
+    )  # fmt: skip
+
+
 class CorrelativeProposer:
     """Global correlative search by branch and bound (:mod:`mapkit.localize.correlative`).
 
@@ -173,7 +190,7 @@ class CorrelativeProposer:
     ) -> None:
         """``search_map``: built before for this map and these ``params``; ``index``: the map index
         file it is mapped from (a pickled proposer then carries the path, not the pyramid)."""
-        from mapkit.localize.correlative import SearchParams, build_search_map
+        from mapkit.localize.correlative import SearchParams
 
         self.map = m
         self._index = index
@@ -181,9 +198,7 @@ class CorrelativeProposer:
         self.T_map_grid = m.origin.as_array()
         if search_map is not None and search_map.params != self.params:
             raise UsageError("a search map built with other search parameters")
-        self.search_map = search_map if search_map is not None else build_search_map(
-            m.occupied_mask, m.free_mask, m.resolution_m, (0.0, 0.0), self.params
-        )  # fmt: skip
+        self.search_map = search_map if search_map is not None else search_map_for(m, self.params)
 
     def __getstate__(self) -> dict[str, object]:
         return {"map": self.map, "params": self.params, "index": self._index}
@@ -291,10 +306,7 @@ class MapLocalizer:
         #: :func:`mapkit.localize.setup.build_localizer`)
         self.method = "correlative"
         self.model_sha256: str | None = None
-        self.lm_field: LMField = fields.lm if fields is not None else prepare_lm(
-            m.occupied_mask, m.resolution_m, m.origin.as_array(),
-            max_distance_m=self.options.max_distance_m, surface=self.options.surface,
-        )  # fmt: skip
+        self.lm_field: LMField = fields.lm if fields is not None else lm_field_for(m, self.options)
         self.scorer = ScanScorer(
             m, scanner, self.options.beam_model,
             lookup_table=None if fields is None else fields.raycast_table,

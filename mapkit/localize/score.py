@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Final
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -124,6 +125,19 @@ def beam_responsibilities(
     return np.asarray(np.where(zn & rn, 1.0, out), dtype=np.float64)
 
 
+#: The scorer's rays stop at unknown cells as at walls.
+_UNKNOWN: Final = "occupied"
+
+
+def scorer_tables(m: OccupancyMap) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """What :class:`ScanScorer` builds per map: the raycaster's lookup table ``(H + 2, W + 2)`` and
+    the distance field of the occupied cells ``(H, W)`` clipped at 1 m (a map index stores them)."""
+    from mapkit.localize.field import distance_field
+
+    table = Raycaster(m, unknown=_UNKNOWN).lookup_table
+    return np.array(table), distance_field(m.occupied_mask, m.resolution_m, 1.0)
+
+
 class ScanScorer:
     """Scores scans at candidate robot poses against a map with the exact raycaster.
 
@@ -146,20 +160,18 @@ class ScanScorer:
         distance_m: NDArray[np.float32] | None = None,
     ) -> None:
         """``lookup_table`` and ``distance_m``: the raycaster's table and the 1 m distance field
-        of this map, built before (:mod:`mapkit.localize.index`)."""
-        from mapkit.localize.field import distance_field
-
+        of this map, built before (:func:`scorer_tables`, :mod:`mapkit.localize.index`)."""
+        if lookup_table is None or distance_m is None:
+            lookup_table, distance_m = scorer_tables(m)
         self.map = m
         self.scanner = scanner
         self.model = model or BeamModel()
         self.through_walls = through_walls
-        self._caster = Raycaster(m, unknown="occupied", table=lookup_table)
+        self._caster = Raycaster(m, unknown=_UNKNOWN, table=lookup_table)
         self._angles = scanner.angles_array()
         self._cos, self._sin = np.cos(self._angles), np.sin(self._angles)
-        if distance_m is not None and distance_m.shape != m.grid.shape:
+        if distance_m.shape != m.grid.shape:
             raise ValueError(f"scorer: a distance field {distance_m.shape} is not of this map {m.grid.shape}")
-        if distance_m is None:
-            distance_m = distance_field(m.occupied_mask, m.resolution_m, 1.0)
         self._dist_m = distance_m
 
     def expected_ranges(self, T_map_base: ArrayLike, *, threads: int | None = 1) -> NDArray[np.float32]:
