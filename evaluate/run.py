@@ -561,6 +561,8 @@ def _localize_staged(
     """A localizer of the shared stages (``correlative``, ``net`` with a full-pose model,
     ``hybrid``): prepared (calibrated) for the map and the recording's scanner, run on worker
     processes, then the latency probe in this process."""
+    from functools import partial
+
     from tqdm import tqdm
 
     from mapkit.evaluate.metrics import CalibrationFigures, LocalizerDecisions
@@ -577,11 +579,11 @@ def _localize_staged(
     what = method if model_path is None else f"{method} ({model_path})"
     tell(f"method  {what}, refinement surface {surface} ({why})")
     threads = choose_threads(opts.threads)
-    key = index_key(
-        m, scanner, method=method, surface=surface, calibration_scans=opts.calibration_scans,
+    key = partial(
+        index_key, m, scanner, method=method, surface=surface, calibration_scans=opts.calibration_scans,
         seed=opts.seed, sensor_profile=opts.sensor_profile, model=model_path,
     )  # fmt: skip
-    index = None if opts.index == "none" else find_index(m, opts.index, key, tell)
+    index = find_index(m, opts.index, key, tell)
     cal_opts = (
         None
         if opts.calibration is not None or index is not None

@@ -74,6 +74,8 @@ def _comparison_line(a: dict[str, Any]) -> str:
 
 
 def _cmd(args: argparse.Namespace) -> int:
+    from functools import partial
+
     import numpy as np
     from tqdm import tqdm
 
@@ -150,11 +152,11 @@ def _cmd(args: argparse.Namespace) -> int:
     say(f"map     {map_path}: {m.grid.shape[1]} x {m.grid.shape[0]} cells of {m.resolution_m:g} m")
     say(f"scanner {scanner.name}: {scanner.beam_count} beams, {scanner.range_max_m:g} m")
     surface: Surface = "centre" if args.surface == "centre" else "boundary"
-    key = index_key(
-        m, scanner, method=args.method, surface=surface, calibration_scans=args.calibration_scans,
+    key = partial(
+        index_key, m, scanner, method=args.method, surface=surface, calibration_scans=args.calibration_scans,
         seed=args.seed, sensor_profile=args.sensor_profile, model=args.model,
     )  # fmt: skip
-    index = None if args.index == "none" else find_index(m, args.index, key, say)
+    index = find_index(m, args.index, key, say)
     with tqdm(
         total=args.calibration_scans, unit="scan", desc="calibrate", disable=args.quiet or index is not None,
         leave=False,

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import zipfile
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -319,12 +320,14 @@ def build_index(
     return path, MapIndex(key, f, cal, info), {"fields": t1 - t0, "calibration": t2 - t1}
 
 
-def find_index(m: OccupancyMap, choice: str, key: IndexKey, say: Any = None) -> MapIndex | None:
-    """The index a command's ``--index`` asks for, checked against the run's ``key``
-    (:func:`index_key`): ``"none"``:
-    none; ``"auto"``: the map's own (:func:`index_path`) when it is there and of this key (one
-    that is not is said to ``say``, one line, and not used); a path: that file, refused
-    (:class:`~mapkit.errors.MapkitError`, one line) unless it is of this key."""
+def find_index(
+    m: OccupancyMap, choice: str, key: Callable[[], IndexKey], say: Any = None
+) -> MapIndex | None:
+    """The index a command's ``--index`` asks for, checked against the run's key (``key()``,
+    :func:`index_key` with the run's arguments, computed only when there is a file to check):
+    ``"none"``: none; ``"auto"``: the map's own (:func:`index_path`) when it is there and of
+    this key (one that is not is said to ``say``, one line, and not used); a path: that file,
+    refused (:class:`~mapkit.errors.MapkitError`, one line) unless it is of this key."""
     import time
 
     if choice == "none":
@@ -333,13 +336,13 @@ def find_index(m: OccupancyMap, choice: str, key: IndexKey, say: Any = None) -> 
     t0 = time.perf_counter()
     if choice != "auto":
         path = Path(choice)
-        found = load_index(path, key)
+        found = load_index(path, key())
     else:
         if m.source_path is None or not index_path(m.source_path).exists():
             return None
         path = index_path(m.source_path)
         try:
-            found = load_index(path, key)
+            found = load_index(path, key())
         except MapkitError as err:
             tell(f"index    not used: {err}")
             return None

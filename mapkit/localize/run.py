@@ -456,6 +456,8 @@ def prepare_recording_localizer(
     Raises:
         MapkitError: bad input (one line).
     """
+    from functools import partial
+
     from tqdm import tqdm
 
     from mapkit.localize.calibrate import calibration_options
@@ -480,11 +482,11 @@ def prepare_recording_localizer(
     say(f"method   {opts.method}, refinement surface {surface} ({why})")
 
     workers = choose_threads(opts.threads)
-    key = index_key(
-        m, scanner, method=opts.method, surface=surface, calibration_scans=opts.calibration_scans,
+    key = partial(
+        index_key, m, scanner, method=opts.method, surface=surface, calibration_scans=opts.calibration_scans,
         seed=opts.seed, sensor_profile=opts.sensor_profile, model=opts.model,
     )  # fmt: skip
-    index = None if opts.index == "none" else find_index(m, opts.index, key, say)
+    index = find_index(m, opts.index, key, say)
     cal_opts = None if opts.calibration is not None or index is not None else calibration_options(
         opts.calibration_scans, opts.seed, opts.sensor_profile, scanner
     )  # fmt: skip
