@@ -177,14 +177,9 @@ def localize_recordings(
     parallelism is over recordings). Everything is checked before the work: the recordings,
     the output, the cluster."""
     from mapkit import __version__
-    from mapkit.fileio import check_writable
 
     say = info or (lambda _msg: None)
-    found = find_recordings(bags)
-    out = Path(out_dir).expanduser()
-    check_writable(out, force=force)
-    if not Path(map_path).exists():
-        raise UsageError(f"{map_path}: no such map")
+    found, out = _checked(bags, map_path, out_dir, force)
     opts = replace(options or LocalizeOptions(), threads=1)
     results, seconds = _run(_one, [(str(b), str(map_path), opts) for b in found], cluster, say)
     per = {name: s for name, _f, s in results}
@@ -201,6 +196,21 @@ def localize_recordings(
 
 
 Task = tuple[str, dict[str, bytes], dict[str, Any]]
+
+
+def _checked(
+    bags: Sequence[str | Path], map_path: str | Path | None, out_dir: str | Path, force: bool
+) -> tuple[list[Path], Path]:
+    """Before any work: the recordings (:func:`find_recordings`), the output (refused when it
+    exists without ``force``), the map (when one is given)."""
+    from mapkit.fileio import check_writable
+
+    found = find_recordings(bags)
+    out = Path(out_dir).expanduser()
+    check_writable(out, force=force)
+    if map_path is not None and not Path(map_path).exists():
+        raise UsageError(f"{map_path}: no such map")
+    return found, out
 
 
 def _run(
@@ -299,14 +309,9 @@ def evaluate_recordings(
     recording's summary."""
     from mapkit import __version__
     from mapkit.evaluate.run import EvaluateOptions
-    from mapkit.fileio import check_writable
 
     say = info or (lambda _msg: None)
-    found = find_recordings(bags)
-    out = Path(out_dir).expanduser()
-    check_writable(out, force=force)
-    if map_path is not None and not Path(map_path).exists():
-        raise UsageError(f"{map_path}: no such map")
+    found, out = _checked(bags, map_path, out_dir, force)
     opts = replace(options or EvaluateOptions(), threads=1)
     m = None if map_path is None else str(map_path)
     md = None if model is None else str(model)
