@@ -22,6 +22,7 @@ import json
 import zipfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +36,7 @@ from mapkit.localize.refine import LMField
 from mapkit.occupancy.occmap import OccupancyMap
 
 __all__ = ["INDEX_FORMAT", "INDEX_SUFFIX", "IndexKey", "MapFields", "MapIndex", "build_fields", "build_index",
-           "find_index", "index_key", "index_path", "load_index", "save_index"]  # fmt: skip
+           "find_index", "index_key", "index_path", "load_index", "mapped_fields", "save_index"]  # fmt: skip
 
 #: The file's format; another is refused (rebuild it with ``mapkit index``).
 INDEX_FORMAT = 1
@@ -100,7 +101,7 @@ class MapFields:
         """Pickled as the index file's path when mapped from one: a worker process maps the same
         file (the pages shared through the page cache) instead of receiving a copy."""
         if self.source is not None:
-            return (_fields_from, (str(self.source),))
+            return (mapped_fields, (str(self.source),))
         return (MapFields, (self.lm, self.search, self.raycast_table, self.score_distance_m, None))
 
     def check(self, m: OccupancyMap, options: Any) -> None:
@@ -220,8 +221,18 @@ def _mapped(path: Path) -> dict[str, NDArray[Any]]:
     return out
 
 
-def _fields_from(path: str) -> MapFields:
-    """The fields of the index at ``path``, mapped (what a pickled :class:`MapFields` becomes)."""
+def mapped_fields(path: str) -> MapFields:
+    """The fields of the index at ``path``, mapped (what a pickled :class:`MapFields` becomes).
+    One mapping per file and version in a process: a worker unpickling a localizer and its
+    search proposer maps the index once."""
+    import os
+
+    st = os.stat(path)
+    return _fields_of(path, st.st_mtime_ns, st.st_size)
+
+
+@lru_cache(maxsize=4)
+def _fields_of(path: str, _mtime_ns: int, _size: int) -> MapFields:
     return load_index(path).fields
 
 

@@ -207,9 +207,9 @@ class CorrelativeProposer:
         index = state.get("index")
         search_map = None
         if index is not None:  # mapped from the same file as in the parent
-            from mapkit.localize.index import load_index
+            from mapkit.localize.index import mapped_fields
 
-            search_map = load_index(index).fields.search  # type: ignore[arg-type]
+            search_map = mapped_fields(str(index)).search
         self.__init__(state["map"], state["params"], search_map, index)  # type: ignore[misc]
 
     def propose(
