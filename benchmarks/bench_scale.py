@@ -89,7 +89,7 @@ def startup(map_yaml: Path, how: str, bag: Path | None, index: Path | None) -> d
 
 
 def measure(name: str, m: Any, map_yaml: Path, scanner: Any, surface: str, bag: Path | None,
-            scans: np.ndarray | None, truth: np.ndarray | None, tmp: Path) -> dict[str, Any]:  # fmt: skip
+            scans: np.ndarray | None, truth: np.ndarray | None) -> dict[str, Any]:  # fmt: skip
     from mapkit.geometry import wrap_angle
     from mapkit.localize.index import build_index, index_path
     from mapkit.threads import start_sampling
@@ -187,7 +187,7 @@ def main() -> None:
             m = campus(k)
             y = save_map(m, tmp / f"campus{k}.yaml", force=True)[0]
             rows.append(measure(f"campus {k}x{k}", m, y, scanner_preset("rplidar-a1"), "boundary", None, None,
-                                None, tmp))  # fmt: skip
+                                None))  # fmt: skip
         if not only:
             for name in PAIRS:
                 p = cleaned(name, tmp)
@@ -195,7 +195,7 @@ def main() -> None:
                     continue
                 gt = p.ground_truth_base()[:N_SCANS]
                 r = p.scans.ranges_m[:N_SCANS].astype(np.float64)
-                rows.append(measure(name, p.map, p.clean, p.scans.scanner, "centre", p.bag, r, gt, tmp))
+                rows.append(measure(name, p.map, p.clean, p.scans.scanner, "centre", p.bag, r, gt))
     if only and OUT_JSON.exists():  # some sizes: the other rows kept from the last run
         mine = {r["map"] for r in rows}
         rows = [r for r in json.loads(OUT_JSON.read_text())["maps"] if r["map"] not in mine] + rows
